@@ -25,6 +25,7 @@ import numpy as np
 from companion.core import model as m
 from companion.core.model import F64
 from companion.core.params import LqrParams, QuadParams, unstack, vec
+from sitl.quad import apply_rowwise
 
 N_INTEGRATOR = 3
 # A setpoint row, world frame ENU (z up): [x, y, z, vx, vy, vz, yaw] [m, m, m, m/s, m/s, m/s, rad].
@@ -91,8 +92,7 @@ def wrench_command(x12: F64, integ: F64, setpoint: F64, gains: LqrDesign, p: Qua
     err = x12 - reference_state(setpoint)
     err[:, m.PSI] = np.angle(np.exp(1j * err[:, m.PSI]))   # yaw error wrapped to (−π, π]
     xbar = np.concatenate([err, integ], axis=1)
-    u = -(xbar @ gains.k[0].T if gains.k.shape[0] == 1
-          else np.einsum("bij,bj->bi", gains.k, xbar))
+    u = -apply_rowwise(gains.k, xbar)
     u[:, 0] += vec(p.hover_thrust_n)
     return u
 

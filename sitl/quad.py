@@ -64,7 +64,7 @@ def rotor_speed_command(u_cmd: F64, p: QuadParams, mp: MotorParams, mixer_inv: F
     clipped so every rotor stays inside [ω_min², ω_max²]. A plain per-rotor clip would turn a
     thrust ceiling into a loss of attitude control.
     """
-    w2 = _apply(mixer_inv, u_cmd)
+    w2 = apply_rowwise(mixer_inv, u_cmd)
     lo = col(mp.min_speed_rad_s) ** 2
     hi = col(mp.max_speed_rad_s) ** 2
     mean = w2.mean(axis=1, keepdims=True)
@@ -76,11 +76,13 @@ def rotor_speed_command(u_cmd: F64, p: QuadParams, mp: MotorParams, mixer_inv: F
     return np.sqrt(np.clip(mean + dev, lo, hi))
 
 
-def _apply(mat: F64, v: F64) -> F64:
-    """Row-wise ``mat @ v`` for ``mat`` ``(batch|1, n, n)``, ``v`` ``(batch, n)``."""
-    if mat.shape[0] == 1:
-        return v @ mat[0].T
-    return np.einsum("bij,bj->bi", mat, v)
+def apply_rowwise(mat: F64, v: F64) -> F64:
+    """Row-wise ``mat @ v`` for ``mat`` ``(batch|1, n, k)``, ``v`` ``(batch, k)``.
+
+    An explicit product-and-sum rather than BLAS or einsum, so that a row gives bit-for-bit the
+    same result whether it is computed alone or inside a batch (BLAS kernels change their
+    summation order with the shapes)."""
+    return (mat * v[:, None, :]).sum(axis=2)
 
 
 def rhs(x: F64, omega_cmd: F64, force_ext_n: F64, p: QuadParams, mp: MotorParams,
@@ -92,7 +94,7 @@ def rhs(x: F64, omega_cmd: F64, force_ext_n: F64, p: QuadParams, mp: MotorParams
     :func:`mixer_matrix`.
     """
     omega = x[:, OMEGA]
-    u = _apply(mixer, omega * omega)
+    u = apply_rowwise(mixer, omega * omega)
     mass, g = vec(p.mass_kg), vec(p.gravity_m_s2)
     ix, iy, iz = vec(p.inertia_x_kg_m2), vec(p.inertia_y_kg_m2), vec(p.inertia_z_kg_m2)
     phi_d, theta_d, psi_d = x[:, m.PHI_D], x[:, m.THETA_D], x[:, m.PSI_D]

@@ -156,7 +156,7 @@ def simulate(wm: WorldModel, x0: F64, u: Inputs, duration_s: float,
     from ``rng`` when WindParams is on). Returns (t ``(n,)`` [s], states ``(n, batch, 23)``)
     recorded every ``record_every`` steps, the initial state included."""
     dt = wm.params.physics_dt_s
-    n_steps = int(round(duration_s / dt))
+    n_steps = round(duration_s / dt)
     x = np.array(x0, dtype=float)
     ts, xs = [0.0], [x.copy()]
     gust = np.zeros((x.shape[0], 2))
