@@ -1,0 +1,416 @@
+"""MAVLink framing around pymavlink's generated v2 codec, used as a pure codec.
+
+Why our own framing instead of ``MAVLink.parse_buffer``: pymavlink's parser, on a frame
+whose CRC fails, throws away the whole length the (possibly corrupt) header claimed, so a
+good frame that starts inside that span is lost; without ``robust_parsing`` it raises on
+junk; and its ``MAVLink_unknown`` drops the header (sysid, compid and seq read as 0). Here
+the header is read by us, a candidate frame is accepted only when
+
+- its CRC (with the dialect's CRC_EXTRA) matches, for a message id the dialect knows, or
+- for an id the dialect does *not* know (no CRC_EXTRA, so no CRC check is possible), when
+  the next byte starts another frame or the datagram/stream ends exactly there,
+
+and otherwise we skip one byte and look for the next start marker (0xFD or 0xFE), as the
+C library does byte by byte. Consecutive unusable bytes are merged into one
+:class:`BadFrame` so that one corrupt region counts once. Every input byte ends up in
+exactly one :class:`Frame` or :class:`BadFrame` (after :meth:`Codec.reset`), and the
+events do not depend on how the stream was split into chunks.
+
+Unknown message ids are reported as ``BadFrame(reason=UNKNOWN_MSG_ID)`` and counted
+separately from corrupt frames: a real ArduPilot link carries many ``ardupilotmega``-only
+messages (AHRS, AHRS2, SIMSTATE, HWSTATUS, MEMINFO, ...) that the common dialect does not
+define, and those are not transmission errors.
+
+MAVLink 1 frames (0xFE) are decoded too (the common v2 module handles both). Signed
+frames are accepted without checking the signature, as pymavlink and the C library do when
+no key is set; signing is not part of this layer.
+"""
+
+from __future__ import annotations
+
+import enum
+import struct
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mav
+
+from protocols.errors import LocalProtocolError
+
+MAGIC_V1 = 0xFE
+MAGIC_V2 = 0xFD
+HEADER_LEN_V1 = 6
+HEADER_LEN_V2 = 10
+CRC_LEN = 2
+SIGNATURE_LEN = 13
+IFLAG_SIGNED = 0x01
+
+#: A run of unusable bytes is reported as one BadFrame up to this many bytes; longer runs
+#: are cut into pieces of exactly this size (deterministic, so chunking cannot change it).
+MAX_BAD_RUN = 4096
+
+_MAGICS = (MAGIC_V1, MAGIC_V2)
+
+
+class BadReason(enum.Enum):
+    """Why bytes could not be turned into a message (first cause in a merged region)."""
+
+    JUNK = "junk"
+    """Bytes that do not start a frame (no start marker, or an unconfirmed unknown id)."""
+    BAD_HEADER = "bad_header"
+    """MAVLink 2 header with incompatibility flags other than SIGNED."""
+    BAD_CRC = "bad_crc"
+    """Known message id, checksum mismatch."""
+    BAD_PAYLOAD = "bad_payload"
+    """Checksum fine but pymavlink could not build the message."""
+    UNKNOWN_MSG_ID = "unknown_msg_id"
+    """A well-framed frame whose message id the dialect does not define."""
+    TRUNCATED = "truncated"
+    """A frame cut off by the end of the datagram or stream."""
+
+
+@dataclass(frozen=True)
+class FrameHeader:
+    """The header of one MAVLink frame, as read from the wire."""
+
+    version: int
+    """1 (0xFE) or 2 (0xFD)."""
+    payload_len: int
+    incompat_flags: int
+    compat_flags: int
+    seq: int
+    sysid: int
+    compid: int
+    msgid: int
+
+    @property
+    def header_len(self) -> int:
+        return HEADER_LEN_V2 if self.version == 2 else HEADER_LEN_V1
+
+    @property
+    def signed(self) -> bool:
+        return bool(self.incompat_flags & IFLAG_SIGNED)
+
+    @property
+    def frame_len(self) -> int:
+        """Total bytes: header, payload, CRC and, if signed, the 13-byte signature."""
+        sig = SIGNATURE_LEN if self.signed else 0
+        return self.header_len + self.payload_len + CRC_LEN + sig
+
+
+def peek_header(buf: bytes | bytearray, start: int = 0) -> FrameHeader | None:
+    """Read the frame header at ``buf[start]``, or None if more bytes are needed.
+
+    ``buf[start]`` must be a start marker (0xFE or 0xFD); raises ValueError otherwise.
+    The header is not validated beyond the marker (see :meth:`FrameHeader.signed` and
+    ``incompat_flags``).
+    """
+    magic = buf[start]
+    if magic == MAGIC_V2:
+        if len(buf) - start < HEADER_LEN_V2:
+            return None
+        _, plen, incompat, compat, seq, sysid, compid, id_lo, id_hi = struct.unpack_from(
+            "<BBBBBBBHB", buf, start
+        )
+        return FrameHeader(2, plen, incompat, compat, seq, sysid, compid, id_lo | (id_hi << 16))
+    if magic == MAGIC_V1:
+        if len(buf) - start < HEADER_LEN_V1:
+            return None
+        _, plen, seq, sysid, compid, msgid = struct.unpack_from("<BBBBBB", buf, start)
+        return FrameHeader(1, plen, 0, 0, seq, sysid, compid, msgid)
+    raise ValueError(f"no MAVLink start marker at offset {start}: 0x{magic:02x}")
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A decoded message and the exact bytes it came from."""
+
+    msg: Any
+    """The pymavlink message object (``msg.get_type()``, fields as attributes)."""
+    raw: bytes
+    header: FrameHeader
+
+
+@dataclass(frozen=True)
+class BadFrame:
+    """Bytes that did not yield a message: a corrupt region or an unknown-id frame."""
+
+    reason: BadReason
+    raw: bytes
+    detail: str = ""
+    header: FrameHeader | None = None
+    """The frame header for UNKNOWN_MSG_ID (pymavlink's MAVLink_unknown loses it)."""
+
+
+Event = Frame | BadFrame
+
+
+@dataclass
+class CodecStats:
+    """Counters of one codec (or tlog reader). Bad regions are counted when closed."""
+
+    messages: int = 0
+    """Frames decoded into messages."""
+    sent: int = 0
+    """Frames encoded."""
+    unknown_frames: int = 0
+    unknown_ids: Counter[int] = field(default_factory=Counter)
+    bad: Counter[BadReason] = field(default_factory=Counter)
+    """Corrupt regions by first cause (UNKNOWN_MSG_ID is not counted here)."""
+    bad_bytes: int = 0
+
+    @property
+    def bad_frames(self) -> int:
+        """Corrupt regions (CRC, junk, header, payload, truncated)."""
+        return sum(self.bad.values())
+
+    @property
+    def dropped_frames(self) -> int:
+        """Everything that did not become a message: corrupt regions and unknown ids."""
+        return self.bad_frames + self.unknown_frames
+
+    def count(self, ev: Event) -> None:
+        if isinstance(ev, Frame):
+            self.messages += 1
+        elif ev.reason is BadReason.UNKNOWN_MSG_ID:
+            self.unknown_frames += 1
+            if ev.header is not None:
+                self.unknown_ids[ev.header.msgid] += 1
+        else:
+            self.bad[ev.reason] += 1
+            self.bad_bytes += len(ev.raw)
+
+
+class FrameClassifier:
+    """Turns one complete candidate frame into a Frame or a BadFrame (pure, never raises).
+
+    The CRC is checked here with the dialect's CRC_EXTRA (so ``MAV_IGNORE_CRC`` in the
+    environment, which pymavlink honours, has no effect) before pymavlink decodes.
+    """
+
+    def __init__(self, dialect: Any = None) -> None:
+        self.dialect: Any = mav if dialect is None else dialect
+        self._mav: Any = self.dialect.MAVLink(None, 0, 0)
+
+    def classify(self, raw: bytes, hdr: FrameHeader) -> Frame | BadFrame:
+        if hdr.version == 2 and hdr.incompat_flags & ~IFLAG_SIGNED:
+            return BadFrame(BadReason.BAD_HEADER, raw, f"incompat_flags 0x{hdr.incompat_flags:02x}")
+        msgtype = self.dialect.mavlink_map.get(hdr.msgid)
+        if msgtype is None:
+            return BadFrame(BadReason.UNKNOWN_MSG_ID, raw, f"msgid {hdr.msgid}", hdr)
+        end = hdr.header_len + hdr.payload_len
+        crc = self.dialect.x25crc(raw[1:end])
+        crc.accumulate(bytes([msgtype.crc_extra]))
+        wire_crc = raw[end] | (raw[end + 1] << 8)
+        if crc.crc != wire_crc:
+            return BadFrame(
+                BadReason.BAD_CRC, raw, f"msgid {hdr.msgid}: 0x{wire_crc:04x} != 0x{crc.crc:04x}"
+            )
+        try:
+            msg = self._mav.decode(bytearray(raw))
+        except (self.dialect.MAVError, struct.error, ValueError, TypeError, IndexError) as exc:
+            return BadFrame(BadReason.BAD_PAYLOAD, raw, f"msgid {hdr.msgid}: {exc}")
+        return Frame(msg, raw, hdr)
+
+    def decode_frame(self, raw: bytes | bytearray) -> Frame | BadFrame:
+        """Classify exactly one complete frame given as bytes."""
+        if len(raw) == 0 or raw[0] not in _MAGICS:
+            return BadFrame(BadReason.JUNK, bytes(raw), "no start marker")
+        hdr = peek_header(raw, 0)
+        if hdr is None or hdr.frame_len != len(raw):
+            return BadFrame(BadReason.TRUNCATED, bytes(raw), "length does not match header")
+        return self.classify(bytes(raw), hdr)
+
+
+class FrameScanner:
+    """Resynchronising scanner over ``[prefix][frame][prefix][frame]...``.
+
+    ``prefix_len`` is 0 for a plain MAVLink stream and 8 for a tlog (the timestamp). Each
+    output item is ``(prefix, event)``: for an accepted frame the prefix that preceded it;
+    for a bad region the first ``prefix_len`` bytes of the region if it began where a
+    record was expected (else ``None``). A bad region's ``raw`` holds all its bytes,
+    prefixes included; a Frame's ``raw`` is the frame alone.
+
+    The rules (module docstring) decide at each offset from the bytes there alone, waiting
+    for more input when those bytes are not all in yet, so output does not depend on how
+    the input was chunked.
+    """
+
+    def __init__(
+        self, classifier: FrameClassifier, *, prefix_len: int = 0, max_bad_run: int = MAX_BAD_RUN
+    ) -> None:
+        self._classifier = classifier
+        self._prefix_len = prefix_len
+        self._max_bad_run = max_bad_run
+        self._buf = bytearray()
+        self._bad = bytearray()
+        self._bad_reason = BadReason.JUNK
+        self._bad_detail = ""
+        self._bad_prefix: bytes | None = None
+        self._at_boundary = True
+
+    def feed(self, data: bytes | bytearray) -> list[tuple[bytes | None, Event]]:
+        """Add bytes; return what they complete. An undecided tail is kept."""
+        self._buf += data
+        return self._drain(final=False)
+
+    def finish(self) -> list[tuple[bytes | None, Event]]:
+        """End of input: settle the buffered tail (TRUNCATED, or an unknown-id frame that
+        ends exactly there) and start afresh at a record boundary."""
+        out = self._drain(final=True)
+        self._at_boundary = True
+        return out
+
+    def _skip(
+        self, n: int, reason: BadReason, detail: str, out: list[tuple[bytes | None, Event]]
+    ) -> None:
+        """Move the first n buffered bytes into the open bad region."""
+        if not self._bad:
+            self._bad_reason, self._bad_detail = reason, detail
+            p = self._prefix_len
+            self._bad_prefix = (
+                bytes(self._buf[:p]) if self._at_boundary and len(self._buf) >= p else None
+            )
+        self._at_boundary = False
+        self._bad += self._buf[:n]
+        del self._buf[:n]
+        if len(self._bad) >= self._max_bad_run:  # callers never skip past the cap
+            self._close_bad(out)
+
+    def _close_bad(self, out: list[tuple[bytes | None, Event]]) -> None:
+        if self._bad:
+            out.append(
+                (self._bad_prefix, BadFrame(self._bad_reason, bytes(self._bad), self._bad_detail))
+            )
+            self._bad.clear()
+
+    def _drain(self, *, final: bool) -> list[tuple[bytes | None, Event]]:
+        out: list[tuple[bytes | None, Event]] = []
+        buf = self._buf
+        p = self._prefix_len
+        while buf:
+            if len(buf) <= p:
+                if not final:
+                    break
+                n = min(len(buf), self._max_bad_run - len(self._bad))
+                self._skip(n, BadReason.TRUNCATED, "record cut off at end of data", out)
+                continue
+            if buf[p] not in _MAGICS:
+                # Jump to the next offset whose frame position holds a start marker.
+                found = [
+                    i for i in (buf.find(MAGIC_V1, p + 1), buf.find(MAGIC_V2, p + 1)) if i >= 0
+                ]
+                n = (min(found) - p) if found else len(buf) - p
+                n = min(n, self._max_bad_run - len(self._bad))
+                self._skip(n, BadReason.JUNK, "no start marker", out)
+                continue
+            hdr = peek_header(buf, p)
+            end = p + hdr.frame_len if hdr is not None else len(buf) + 1
+            if hdr is None or end > len(buf):
+                if not final:
+                    break
+                self._skip(1, BadReason.TRUNCATED, "frame cut off at end of data", out)
+                continue
+            ev = self._classifier.classify(bytes(buf[p:end]), hdr)
+            if isinstance(ev, BadFrame) and ev.reason is BadReason.UNKNOWN_MSG_ID:
+                # No CRC check is possible; trust the framing only if the next record
+                # starts right after it (or the data ends exactly there).
+                if end + p < len(buf):
+                    confirmed = buf[end + p] in _MAGICS
+                elif final:
+                    confirmed = True
+                else:
+                    break
+                if not confirmed:
+                    self._skip(1, BadReason.JUNK, f"unconfirmed frame, msgid {hdr.msgid}", out)
+                    continue
+            elif isinstance(ev, BadFrame):
+                self._skip(1, ev.reason, ev.detail, out)
+                continue
+            self._close_bad(out)
+            out.append((bytes(buf[:p]), ev))
+            del buf[:end]
+            self._at_boundary = True
+        if final:
+            self._close_bad(out)
+        return out
+
+
+class Codec:
+    """Encode messages with a running sequence number; decode a byte stream into events.
+
+    ``dialect`` is a pymavlink generated v2 module (default ``common``); passing
+    ``pymavlink.dialects.v20.ardupilotmega`` lets a reader decode ArduPilot's own
+    messages too. Build outgoing messages with the dialect's classes or with
+    ``codec.mav.<name>_encode(...)`` (which only constructs, it sends nothing).
+    """
+
+    def __init__(self, src_system: int = 0, src_component: int = 0, *, dialect: Any = None) -> None:
+        for name, value in (("src_system", src_system), ("src_component", src_component)):
+            if not 0 <= value <= 255:
+                raise LocalProtocolError(f"{name} must be 0..255, got {value}")
+        self._classifier = FrameClassifier(dialect)
+        self._mav: Any = self._classifier.dialect.MAVLink(None, src_system, src_component)
+        self._scanner = FrameScanner(self._classifier)
+        self.stats = CodecStats()
+
+    # -- sending ---------------------------------------------------------------------
+
+    @property
+    def mav(self) -> Any:
+        """The pymavlink ``MAVLink`` object (file=None), for its ``*_encode`` builders."""
+        return self._mav
+
+    @property
+    def seq(self) -> int:
+        """Sequence number the next encoded frame will carry (0..255)."""
+        return int(self._mav.seq)
+
+    def encode(self, msg: Any) -> bytes:
+        """Pack ``msg`` as one MAVLink 2 frame from our sysid/compid and advance seq.
+
+        pymavlink's ``pack()`` stamps ``mav.seq`` but leaves advancing it to ``send()``,
+        which needs a file; we advance it here (mod 256). Values that do not fit their
+        wire type raise :class:`LocalProtocolError`.
+        """
+        try:
+            raw = msg.pack(self._mav)
+        except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
+            name = msg.get_type() if hasattr(msg, "get_type") else type(msg).__name__
+            raise LocalProtocolError(f"cannot encode {name}: {exc}") from exc
+        self._mav.seq = (self._mav.seq + 1) % 256
+        self.stats.sent += 1
+        return bytes(raw)
+
+    # -- receiving -------------------------------------------------------------------
+
+    def receive_bytes(self, data: bytes | bytearray) -> list[Any]:
+        """Feed stream bytes; return the decoded messages. Bad frames are counted in
+        :attr:`stats` and dropped. Never raises on any input."""
+        return [ev.msg for ev in self.receive_frames(data) if isinstance(ev, Frame)]
+
+    def receive_frames(self, data: bytes | bytearray) -> list[Event]:
+        """Feed stream bytes; return every complete :class:`Frame` and :class:`BadFrame`
+        (corrupt regions and unknown-id frames). A partial frame is kept for next time."""
+        return self._counted(self._scanner.feed(data))
+
+    def reset(self) -> list[BadFrame]:
+        """End of a datagram (or of the stream): settle what is buffered and start afresh.
+
+        Buffered bytes that cannot complete a frame become a TRUNCATED bad frame; an
+        unknown-id frame that ends exactly at the boundary is accepted as such. Returns
+        these bad frames (they are counted in :attr:`stats` too). A complete known frame
+        was already returned by the previous call, so none is lost here.
+        """
+        return [ev for ev in self._counted(self._scanner.finish()) if isinstance(ev, BadFrame)]
+
+    def decode_frame(self, raw: bytes | bytearray) -> Frame | BadFrame:
+        """Classify exactly one complete frame (not counted in stats). Never raises."""
+        return self._classifier.decode_frame(raw)
+
+    def _counted(self, items: list[tuple[bytes | None, Event]]) -> list[Event]:
+        events = [ev for _, ev in items]
+        for ev in events:
+            self.stats.count(ev)
+        return events
