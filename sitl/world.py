@@ -64,6 +64,8 @@ class Inputs:
     """Rover command ``(batch, 2)``: [V, ω] [m/s, rad/s] (cmd_vel linear.x, angular.z)."""
     wind_m_s: F64
     """Wind velocity ``(batch, 3)`` [m/s]."""
+    extra_force_n: F64 | None = None
+    """Any further world-frame force on the quad ``(batch, 3)`` [N] (tests, a snag); None = 0."""
 
 
 def initial_state(wm: WorldModel, batch: int, quad_pos_m: F64 | None = None,
@@ -101,7 +103,7 @@ def rhs(x: F64, u: Inputs, wm: WorldModel) -> F64:
     p = wm.params
     xq = x[:, QUAD]
     f_tether = tether_force_on_quad_n(x, wm)
-    f_ext = f_tether
+    f_ext = f_tether if u.extra_force_n is None else f_tether + u.extra_force_n
     if wm.drag_on:
         f_ext = f_ext + quad.drag_force_n(xq[:, m.VEL], u.wind_m_s, p.quad)
     wrench = autopilot.wrench_command(xq[:, :m.N_STATE], x[:, INTEG], u.setpoint, wm.gains, p.quad)
@@ -123,13 +125,19 @@ def step(x: F64, u: Inputs, dt: float, wm: WorldModel) -> F64:
     return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def wind_step(gust_m_s: F64, dt: float, wm: WorldModel, rng: np.random.Generator) -> F64:
-    """Advance the horizontal gusts ``(batch, 2)`` [m/s] by ``dt``: an exactly discretised
-    Ornstein–Uhlenbeck process with the stationary std and time constant of WindParams."""
+def wind_gust_update(gust_m_s: F64, dt: float, wm: WorldModel, normals: F64) -> F64:
+    """Advance the horizontal gusts ``(batch, 2)`` [m/s] by ``dt`` with standard normal draws
+    ``normals`` ``(batch, 2)``: an exactly discretised Ornstein–Uhlenbeck process with the
+    stationary std and time constant of WindParams."""
     w = wm.params.wind
     a = np.exp(-dt / col(w.gust_time_constant_s))
     s = col(w.gust_std_m_s) * np.sqrt(1.0 - a * a)
-    return a * gust_m_s + s * rng.standard_normal(gust_m_s.shape)
+    return a * gust_m_s + s * normals
+
+
+def wind_step(gust_m_s: F64, dt: float, wm: WorldModel, rng: np.random.Generator) -> F64:
+    """:func:`wind_gust_update` drawing from ``rng``."""
+    return wind_gust_update(gust_m_s, dt, wm, rng.standard_normal(gust_m_s.shape))
 
 
 def wind_vector(gust_m_s: F64, wm: WorldModel) -> F64:

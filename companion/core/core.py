@@ -1,0 +1,276 @@
+"""``CompanionCore.step(inputs, now) -> outputs``: one control tick of the tethered pair.
+
+Per tick, for every batch element (a single vehicle pair is a batch of one):
+
+1. the ESO (:mod:`companion.core.eso`) updates its tether-force estimate from the quad's
+   telemetry;
+2. the force on the *follower* is that estimate (quad follows) or its negative (rover follows:
+   the rover has no force sensor, the tether's two ends feel equal and opposite forces);
+3. the leader estimator (:mod:`companion.core.estimators`) turns force and the follower's own
+   position into a leader position and velocity;
+4. the follower's admittance (:mod:`companion.core.admittance`) advances, driven by that force,
+   with the desired velocity zero or the leader-velocity estimate (:attr:`CoreParams.variant`);
+5. outputs: the quad's position setpoint (ENU; the mission when it leads, the admittance
+   reference when it follows) and the rover's ``cmd_vel`` (when it follows; when it leads its
+   own planner drives it and the core sends nothing).
+
+At a role switch the new follower's admittance starts from where the vehicle is
+(:attr:`CoreParams.handover` ``"bumpless"``), or keeps the previous follower's reference as the
+paper's simulation evidently did (``"paper"``: the jump of its Fig. 4c).
+
+The core is pure: time is an argument, no I/O, no clock, no RNG; state is an explicit value
+(:class:`CoreState`) that the class :class:`CompanionCore` only holds for convenience.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from companion.core import admittance, eso, estimators, method28, rover
+from companion.core.model import F64
+from companion.core.params import (
+    AdmittanceParams,
+    ParameterError,
+    QuadParams,
+    RoverParams,
+    TetherParams,
+    _check,
+)
+from companion.core.roles import QUAD_LEADS, ROVER_LEADS, Roles
+from companion.core.telemetry import QuadTelemetry, RoverOdometry
+
+Variant = Literal["with_velocity_estimation", "without_velocity_estimation", "method_28"]
+VARIANTS: tuple[Variant, ...] = ("with_velocity_estimation", "without_velocity_estimation",
+                                 "method_28")
+N_SETPOINT = 7  # [x y z vx vy vz yaw], ENU [m, m/s, rad]
+
+
+@dataclasses.dataclass(frozen=True)
+class CoreParams:
+    """Everything the core knows: its model of the vehicles and tether, and its settings."""
+
+    quad: QuadParams = dataclasses.field(default_factory=QuadParams)
+    tether: TetherParams = dataclasses.field(default_factory=TetherParams)
+    rover: RoverParams = dataclasses.field(default_factory=RoverParams)
+    admittance: AdmittanceParams = dataclasses.field(default_factory=AdmittanceParams)
+    eso: eso.EsoParams = dataclasses.field(default_factory=eso.EsoParams)
+    estimator: estimators.EstimatorParams = dataclasses.field(
+        default_factory=estimators.EstimatorParams)
+    method28: method28.Method28Params = dataclasses.field(
+        default_factory=method28.Method28Params)
+    variant: Variant = "with_velocity_estimation"
+    """The follower's desired velocity: the leader estimate ("with"), zero ("without"), or
+    [28]'s leader-side admittance with a follower without estimation ("method_28")."""
+    handover: Literal["bumpless", "paper"] = "bumpless"
+    """Admittance state at a role switch (module docstring)."""
+    control_dt_s: float = 0.02
+    """Control period [s] (50 Hz, the companion's default rate)."""
+    quad_velocity_feedforward: bool = True
+    """Send the admittance velocity Ṙ with the quad follower's position setpoint (the
+    autopilot's loop then tracks the reference's motion, not only its position)."""
+    rover_position_gain_1_s: float = 0.0
+    """Rover follower: v_cmd = Ṙ + k·(R − p_rover) [1/s]. 0 is the paper's reading (the
+    rover's reference is the admittance velocity, R_m,gr = [R_Ẋ R_Ẏ], eq. 47)."""
+    rover_allow_reverse: bool = True
+    """The rover follower may back up rather than turn round (companion.core.rover)."""
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ParameterError(f"CoreParams.variant must be one of {VARIANTS}, "
+                                 f"got {self.variant!r}")
+        if self.handover not in ("bumpless", "paper"):
+            raise ParameterError("CoreParams.handover must be 'bumpless' or 'paper'")
+        _check("CoreParams.control_dt_s", self.control_dt_s, positive=True)
+        _check("CoreParams.rover_position_gain_1_s", self.rover_position_gain_1_s, nonneg=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class CoreInputs:
+    """One tick's inputs (telemetry-shaped; no ground truth)."""
+
+    quad: QuadTelemetry
+    rover: RoverOdometry
+    role: Roles
+    """Who leads ``(batch,)``: roles.QUAD_LEADS or roles.ROVER_LEADS (from the arbiter)."""
+    quad_mission: F64
+    """The quad leader's path at ``now`` ``(batch, 7)``: [x y z vx vy vz yaw] ENU; its z and
+    yaw are also the follower quad's altitude and heading references."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CoreOutputs:
+    """One tick's outputs and diagnostics."""
+
+    quad_setpoint: F64
+    """Position setpoint ``(batch, 7)``: [x y z vx vy vz yaw] ENU [m, m/s, rad]."""
+    rover_cmd: F64
+    """cmd_vel ``(batch, 2)``: [linear.x, angular.z] FLU [m/s, rad/s] (zero where inactive)."""
+    rover_cmd_active: npt.NDArray[np.bool_]
+    """``(batch,)``: the core commands the rover (it follows); else the rover drives itself."""
+    force_on_quad_n: F64
+    """ESO estimate of the tether force on the quad ``(batch, 3)`` [N] (ENU)."""
+    leader_pos_m: F64
+    """Estimated leader position, horizontal ``(batch, 2)`` [m]."""
+    leader_vel_m_s: F64
+    """Estimated leader velocity, horizontal ``(batch, 2)`` [m/s]."""
+    follower_ref_m: F64
+    """The follower's admittance reference R ``(batch, 2)`` [m]."""
+    role: Roles
+
+
+@dataclasses.dataclass(frozen=True)
+class CoreState:
+    """Everything the core carries from one tick to the next."""
+
+    eso_x: F64
+    eso_u: F64
+    adm: F64
+    est: estimators.EstimatorState
+    m28: F64
+    role: Roles
+    t_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class CoreDesign:
+    """What is computed once from the parameters (gains, discretisations)."""
+
+    params: CoreParams
+    eso: eso.EsoDesign
+    adm: admittance.AdmittanceDesign
+    m28: method28.Method28Design
+
+
+def design(params: CoreParams) -> CoreDesign:
+    """All start-up computation: observer gain, exact discretisations."""
+    dt = params.control_dt_s
+    return CoreDesign(params=params, eso=eso.design(params.quad, params.eso, dt),
+                      adm=admittance.design(params.admittance, dt),
+                      m28=method28.design(params.method28, dt))
+
+
+def _follower_kinematics(inp: CoreInputs, role: Roles) -> tuple[F64, F64]:
+    """The follower's 3-D position and horizontal velocity ``(b, 3)``, ``(b, 2)``."""
+    quad_follows = (role == ROVER_LEADS)[:, None]
+    rover_pos = np.zeros_like(inp.quad.pos_m)
+    rover_pos[:, :2] = inp.rover.pos_m
+    heading = np.stack([np.cos(inp.rover.yaw_rad), np.sin(inp.rover.yaw_rad)], axis=1)
+    rover_vel = inp.rover.speed_m_s[:, None] * heading
+    pos = np.where(quad_follows, inp.quad.pos_m, rover_pos)
+    vel = np.where(quad_follows, inp.quad.vel_m_s[:, :2], rover_vel)
+    return pos, vel
+
+
+def _measurement(inp: CoreInputs) -> F64:
+    q = inp.quad
+    return eso.measurement(q.att_rad, q.rates_rad_s, q.pos_m, q.vel_m_s)
+
+
+def initial_state(d: CoreDesign, inp: CoreInputs, now_s: float) -> CoreState:
+    """The state before the first tick: the ESO at the measured states with zero force, the
+    follower's admittance and the leader estimator at the follower's pose."""
+    p = d.params
+    y = _measurement(inp)
+    pos, vel = _follower_kinematics(inp, inp.role)
+    force0 = np.zeros_like(pos)
+    est = estimators.reset(estimators.measure(force0, pos, p.tether, p.estimator), p.estimator)
+    return CoreState(
+        eso_x=eso.initial_estimate(y),
+        eso_u=eso.input_vector(inp.quad.att_rad, inp.quad.thrust_norm, p.quad, p.eso,
+                               p.eso.model),
+        adm=admittance.reset(pos[:, :2], vel),
+        est=est,
+        m28=method28.reset(inp.quad.pos_m[:, :2], inp.quad.vel_m_s[:, :2]),
+        role=inp.role.copy(), t_s=now_s)
+
+
+def step(state: CoreState, inp: CoreInputs, now_s: float,
+         d: CoreDesign) -> tuple[CoreState, CoreOutputs]:
+    """One control tick (module docstring). ``now_s`` [s] is the tick's time."""
+    p = d.params
+    q = inp.quad
+    role = inp.role
+    # 1. tether force on the quad (eq. 35)
+    eso_x = eso.step(state.eso_x, state.eso_u, _measurement(inp), d.eso)
+    eso_u = eso.input_vector(q.att_rad, q.thrust_norm, p.quad, p.eso, p.eso.model)
+    f_quad = eso.force_estimate_n(eso_x)
+    # 2. the follower and the force it feels
+    quad_follows = role == ROVER_LEADS
+    f_follower = np.where(quad_follows[:, None], f_quad, -f_quad)
+    pos_f, vel_f = _follower_kinematics(inp, role)
+    switched = role != state.role
+    # 3. leader estimate (restarted at a switch: the follower, and the force's sign, changed)
+    meas = estimators.measure(f_follower, pos_f, p.tether, p.estimator)
+    est = estimators.select(switched, estimators.reset(meas, p.estimator), state.est)
+    est, leader_pos, leader_vel = estimators.step(est, meas, p.estimator, p.control_dt_s)
+    # 4. follower admittance (eqs. 40–41)
+    adm_state = state.adm
+    if p.handover == "bumpless":
+        adm_state = np.where(switched[:, None, None], admittance.reset(pos_f[:, :2], vel_f),
+                             adm_state)
+    desired_vel = (leader_vel if p.variant == "with_velocity_estimation"
+                   else np.zeros_like(leader_vel))
+    adm_state = admittance.step(adm_state, f_follower[:, :2], desired_vel, d.adm)
+    ref_pos, ref_vel = admittance.reference(adm_state)
+    # 5a. the quad: mission when leading ([28]: through its leader admittance), else follow
+    m28_state = state.m28
+    quad_leads = role == QUAD_LEADS
+    became_leader = switched & quad_leads
+    m28_state = np.where(became_leader[:, None, None],
+                         method28.reset(q.pos_m[:, :2], q.vel_m_s[:, :2]), m28_state)
+    leader_sp = inp.quad_mission.copy()
+    if p.variant == "method_28":
+        m28_state = method28.step(m28_state, f_quad[:, :2], inp.quad_mission[:, :2], d.m28)
+        leader_sp[:, 0:2] = m28_state[:, :, 0]
+        leader_sp[:, 3:5] = m28_state[:, :, 1]
+    follow_sp = inp.quad_mission.copy()
+    follow_sp[:, 0:2] = ref_pos
+    follow_sp[:, 3:5] = ref_vel if p.quad_velocity_feedforward else 0.0
+    quad_sp = np.where(quad_follows[:, None], follow_sp, leader_sp)
+    # 5b. the rover follows the admittance velocity (eq. 47) when the quad leads
+    vel_cmd = ref_vel + p.rover_position_gain_1_s * (ref_pos - inp.rover.pos_m)
+    twist = rover.twist_from_planar_velocity(vel_cmd, inp.rover.yaw_rad, p.rover,
+                                             allow_reverse=p.rover_allow_reverse)
+    rover_active = quad_leads
+    rover_cmd = np.where(rover_active[:, None], twist, 0.0)
+    new_state = CoreState(eso_x=eso_x, eso_u=eso_u, adm=adm_state, est=est, m28=m28_state,
+                          role=role.copy(), t_s=now_s)
+    out = CoreOutputs(quad_setpoint=quad_sp, rover_cmd=rover_cmd, rover_cmd_active=rover_active,
+                      force_on_quad_n=f_quad, leader_pos_m=leader_pos, leader_vel_m_s=leader_vel,
+                      follower_ref_m=ref_pos, role=role.copy())
+    return new_state, out
+
+
+class CompanionCore:
+    """The pure step with its state held: ``core.step(inputs, now) -> outputs``.
+
+    Construction computes the design (no I/O); the first ``step`` initialises the state from
+    that tick's inputs. :func:`step` is the same computation as a pure function (a test shows
+    the two agree).
+    """
+
+    def __init__(self, params: CoreParams | None = None) -> None:
+        self.design = design(params or CoreParams())
+        self.state: CoreState | None = None
+
+    @property
+    def params(self) -> CoreParams:
+        return self.design.params
+
+    def step(self, inputs: CoreInputs, now_s: float) -> CoreOutputs:
+        if self.state is None:
+            self.state = initial_state(self.design, inputs, now_s)
+        self.state, out = step(self.state, inputs, now_s, self.design)
+        return out
+
+    def reset(self) -> None:
+        """Forget the state; the next step starts afresh (e.g. after a link loss)."""
+        self.state = None
+
+
+__all__ = ["VARIANTS", "CompanionCore", "CoreDesign", "CoreInputs", "CoreOutputs", "CoreParams",
+           "CoreState", "design", "initial_state", "step"]

@@ -1,0 +1,112 @@
+"""The world behind the endpoints: one simulated pair (batch of one) that the MAVLink side (the
+quad's autopilot emulation) and the Zenoh side (the rover node) both attach to.
+
+The host owns the world state and the simulated clock and holds the newest inputs each side
+delivers: the autopilot's position setpoint (ENU row, what the flight-mode logic decided to fly)
+and the rover's wheel command (``cmd_vel`` after the rover node's deadline and clamps). Each
+``advance(dt)`` integrates the physics with those inputs held. No sockets and no wall clock here:
+the serve loop decides *when* to advance (lockstep: when the companion has answered a tick;
+real time: from the wall clock) and the adapters translate the wire to and from these values.
+
+Frames: everything here is the paper's ENU/FLU; the MAVLink adapter converts to NED at the wire.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from companion.core import model as m
+from companion.core.model import F64
+from companion.core.params import WorldParams
+from companion.core.telemetry import QuadTelemetry, RoverOdometry
+from sitl import sense, world
+from sitl.loop import N_NOISE_QUAD, N_NOISE_ROVER, NoiseStream
+
+
+@dataclasses.dataclass(frozen=True)
+class Truth:
+    """SITL-only ground truth, for evaluation (DEBUG_VECT / NAMED_VALUE_FLOAT), never control."""
+
+    tether_force_on_quad_n: F64
+    """(3,) [N] ENU."""
+    tether_length_m: float
+    rover_pose: F64
+    """(3,): x, y [m] ENU, heading [rad]."""
+    quad_pos_m: F64
+    """(3,) [m] ENU."""
+
+
+class WorldHost:
+    """One vehicle pair in a world, stepped on demand (module docstring)."""
+
+    def __init__(self, params: WorldParams, quad_pos_m: F64, rover_pose: F64,
+                 seed: int = 0) -> None:
+        self.params = params
+        self.model = world.build(params)
+        self.x = world.initial_state(self.model, 1, np.asarray(quad_pos_m, float)[None],
+                                     np.asarray(rover_pose, float)[None])
+        self.t_s = 0.0
+        self.setpoint = world.hold_inputs(self.x, self.model).setpoint[0].copy()
+        """The autopilot's current position setpoint (7,) ENU: [x y z vx vy vz yaw]."""
+        self.rover_cmd = np.zeros(2)
+        """The rover's current wheel command (2,): [V m/s, ω rad/s]."""
+        self._noise = (NoiseStream([seed], N_NOISE_QUAD + N_NOISE_ROVER)
+                       if params.noise.enabled else None)
+        self._wind = NoiseStream([seed + 1_000_003], 2) if params.wind.enabled else None
+        self._gust = np.zeros((1, 2))
+
+    def hold_here(self) -> None:
+        """Setpoint := where the quad is, level, current yaw (a hold / loiter)."""
+        self.setpoint = world.hold_inputs(self.x, self.model).setpoint[0].copy()
+
+    def advance(self, dt_s: float) -> None:
+        """Integrate ``dt_s`` [s] (a whole number of physics steps) with the inputs held."""
+        dt_p = self.params.physics_dt_s
+        n = int(round(dt_s / dt_p))
+        if n < 1 or abs(n * dt_p - dt_s) > 1e-9:
+            raise ValueError(f"advance({dt_s}) is not a whole number of {dt_p} s physics steps")
+        wind = np.zeros((1, 3))
+        for _ in range(n):
+            if self._wind is not None:
+                self._gust = world.wind_gust_update(self._gust, dt_p, self.model,
+                                                    self._wind.next())
+                wind = world.wind_vector(self._gust, self.model)
+            u = world.Inputs(setpoint=self.setpoint[None].copy(),
+                             rover_cmd=self.rover_cmd[None].copy(), wind_m_s=wind)
+            self.x = world.step(self.x, u, dt_p, self.model)
+        self.t_s += n * dt_p
+
+    def telemetry(self) -> tuple[QuadTelemetry, RoverOdometry]:
+        """What the autopilot and the rover would report now (with the configured noise)."""
+        draws = self._noise.next() if self._noise is not None else None
+        q = sense.quad_telemetry(self.x, self.setpoint[None], self.model,
+                                 None if draws is None else draws[:, :N_NOISE_QUAD])
+        r = sense.rover_telemetry(self.x, self.model,
+                                  None if draws is None else draws[:, N_NOISE_QUAD:])
+        return q, r
+
+    def truth(self) -> Truth:
+        f = world.tether_force_on_quad_n(self.x, self.model)[0]
+        qp = self.x[0, world.QUAD_POS]
+        rp = world.rover_attach_m(self.x)[0]
+        return Truth(tether_force_on_quad_n=f, tether_length_m=float(np.linalg.norm(qp - rp)),
+                     rover_pose=self.x[0, world.ROVER.start:world.ROVER.start + 3].copy(),
+                     quad_pos_m=qp.copy())
+
+    @property
+    def quad_state(self) -> F64:
+        """The quad's 12 rigid-body states (eq. 7 layout, ENU) — for the autopilot emulation."""
+        return self.x[0, :m.N_STATE].copy()
+
+    @property
+    def rotor_speeds_rad_s(self) -> F64:
+        return self.x[0, m.N_STATE:world.QUAD.stop].copy()
+
+    def landed(self, ground_alt_m: float = 0.05) -> bool:
+        """The quad at or below ``ground_alt_m`` [m] and not climbing."""
+        return bool(self.x[0, m.Z] <= ground_alt_m and self.x[0, m.Z_D] <= 1e-3)
+
+
+__all__ = ["Truth", "WorldHost"]

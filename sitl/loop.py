@@ -1,0 +1,223 @@
+"""The in-process closed loop: the world and the companion core, no sockets, batched.
+
+Each control tick (default 50 Hz): telemetry from the world (sitl.sense, optional seeded noise)
+→ the role for this tick (the scenario's schedule or the rover's obstacle sensor) → the quad's
+mission reference → ``companion.core.core.step`` → the quad setpoint and, when the rover
+follows, its ``cmd_vel``; when the rover leads, its own planner (:func:`rover_leader_command`)
+drives it along its scenario path → the physics advances ``control_dt / physics_dt`` RK4 steps.
+
+The core sees only :class:`CoreInputs` (telemetry-shaped); ground truth (the tether force, the
+leader's pose) is recorded beside it for the metrics, never handed to it.
+
+Randomness is per batch element: element i draws from its own ``numpy.random.Generator``
+(seeded by ``seeds[i]``) in chunks, so a run inside a batch is bit-identical to the same run on
+its own, and the same seed gives the same run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from companion.core import core as cc
+from companion.core import roles
+from companion.core import rover as rover_ctl
+from companion.core.model import F64
+from companion.core.params import ParameterError, WorldParams
+from sitl import rover, scenario, sense, world
+
+N_NOISE_QUAD = 13   # att 3, rates 3, pos 3, vel 3, thrust 1
+N_NOISE_ROVER = 3   # pos 2, yaw 1
+ROVER_LEADER_GAIN_1_S = 1.0
+"""The SITL rover planner's position gain when it leads: v = v_path + k·(p_path − p) [1/s]."""
+
+
+class NoiseStream:
+    """Standard normal draws per tick ``(batch, n)``, element i from its own Generator."""
+
+    def __init__(self, seeds: Sequence[int], n: int, chunk: int = 512) -> None:
+        self._rngs = [np.random.default_rng(s) for s in seeds]
+        self._n, self._chunk = n, chunk
+        self._buf = np.empty((len(seeds), 0, n))
+        self._i = 0
+
+    def next(self) -> F64:
+        if self._i >= self._buf.shape[1]:
+            self._buf = np.stack([r.standard_normal((self._chunk, self._n)) for r in self._rngs])
+            self._i = 0
+        out = self._buf[:, self._i]
+        self._i += 1
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopResult:
+    """Records at the control rate: ``(n_ticks, batch, …)``; paths ``(n_ticks, 2)``."""
+
+    t_s: F64
+    quad_pos_m: F64
+    quad_vel_m_s: F64
+    rover_pos_m: F64
+    rover_yaw_rad: F64
+    quad_setpoint: F64
+    rover_cmd: F64
+    follower_ref_m: F64
+    force_est_n: F64
+    force_true_n: F64
+    leader_pos_est_m: F64
+    leader_vel_est_m_s: F64
+    role: np.ndarray
+    quad_path_m: F64
+    rover_path_m: F64
+    variant: str
+
+    def leader_follower_xy(self) -> tuple[F64, F64]:
+        """Horizontal positions of whoever leads and follows at each tick ``(n, b, 2)``."""
+        rover_leads = (self.role == roles.ROVER_LEADS)[..., None]
+        q = self.quad_pos_m[..., :2]
+        return np.where(rover_leads, self.rover_pos_m, q), np.where(rover_leads, q,
+                                                                     self.rover_pos_m)
+
+
+def _set(obj: Any, dotted: str, value: Any) -> Any:
+    head, _, rest = dotted.partition(".")
+    if not dataclasses.is_dataclass(obj) or head not in {f.name for f in
+                                                         dataclasses.fields(obj)}:
+        raise ParameterError(f"unknown parameter {dotted!r} on {type(obj).__name__}")
+    if rest:
+        return dataclasses.replace(obj, **{head: _set(getattr(obj, head), rest, value)})
+    current = getattr(obj, head)
+    if isinstance(current, bool) and not isinstance(value, bool):
+        raise ParameterError(f"{dotted} expects true/false, got {value!r}")
+    if isinstance(current, float | int) and not isinstance(current, bool):
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise ParameterError(f"{dotted} expects a number, got {value!r}")
+        value = float(value)
+    return dataclasses.replace(obj, **{head: value})
+
+
+SHARED_SECTIONS = ("quad", "tether", "rover")
+"""Sections that are both the world's truth and the core's model: an override sets both
+(``world.quad.mass_kg`` or ``core.quad.mass_kg`` sets one)."""
+
+
+def apply_overrides(wp: WorldParams, cp: cc.CoreParams,
+                    overrides: Mapping[str, Any]) -> tuple[WorldParams, cc.CoreParams]:
+    """Dotted ``KEY=VALUE`` overrides: ``world.*`` / ``core.*`` explicitly, the shared sections
+    on both, world-only sections (``noise``, ``wind``, ``motor``, ``lqr``, ``physics_dt_s``) on
+    the world, everything else on the core (``admittance.mass_kg``, ``variant``, …)."""
+    world_only = {"noise", "wind", "motor", "lqr", "physics_dt_s"}
+    for key, value in overrides.items():
+        head = key.split(".", 1)[0]
+        if head == "world":
+            wp = _set(wp, key.split(".", 1)[1], value)
+        elif head == "core":
+            cp = _set(cp, key.split(".", 1)[1], value)
+        elif head in SHARED_SECTIONS:
+            wp, cp = _set(wp, key, value), _set(cp, key, value)
+        elif head in world_only:
+            wp = _set(wp, key, value)
+        else:
+            cp = _set(cp, key, value)
+    return wp, cp
+
+
+def rover_leader_command(odom: Any, path_pos: F64, path_vel: F64, cp: cc.CoreParams) -> F64:
+    """The SITL rover's own planner when it leads: track its path, ``(batch, 2)`` twist."""
+    v = path_vel[None] + ROVER_LEADER_GAIN_1_S * (path_pos[None] - odom.pos_m)
+    return rover_ctl.twist_from_planar_velocity(v, odom.yaw_rad, cp.rover, allow_reverse=False)
+
+
+def mission_row(sc: scenario.Scenario, t_s: float) -> F64:
+    """The quad leader's setpoint row ``(7,)`` at ``t_s``: path, altitude, zero yaw."""
+    pos, vel = sc.quad_path.at(t_s)
+    return np.array([pos[0], pos[1], sc.quad_altitude_m, vel[0], vel[1], 0.0, 0.0])
+
+
+def initial_world(wm: world.WorldModel, sc: scenario.Scenario, batch: int) -> F64:
+    """Both vehicles at the start of their paths, the quad above the rover at its altitude."""
+    r0, rv0 = sc.rover_path.at(0.0)
+    heading = float(np.arctan2(rv0[1], rv0[0])) if np.hypot(*rv0) > 0 else 0.0
+    q0 = np.array([[r0[0], r0[1], sc.quad_altitude_m]])
+    return world.initial_state(wm, batch, q0, np.array([[r0[0], r0[1], heading]]))
+
+
+def run(sc: scenario.Scenario, wp: WorldParams, cp: cc.CoreParams, *, batch: int = 1,
+        seeds: Sequence[int] | None = None,
+        on_tick: Callable[[float, cc.CoreInputs], None] | None = None) -> LoopResult:
+    """Run ``sc`` for every element of a (possibly batched) parameter set. ``seeds`` per element
+    (default ``sc.seed`` for all). ``on_tick`` sees each tick's core inputs (for tests)."""
+    seeds = list(seeds) if seeds is not None else [sc.seed] * batch
+    if len(seeds) != batch:
+        raise ValueError(f"{len(seeds)} seeds for a batch of {batch}")
+    wm = world.build(wp)
+    d = cc.design(cp)
+    dt_c, dt_p = cp.control_dt_s, wp.physics_dt_s
+    n_sub = int(round(dt_c / dt_p))
+    if abs(n_sub * dt_p - dt_c) > 1e-12:
+        raise ParameterError(f"control period {dt_c} s is not a multiple of the physics step "
+                             f"{dt_p} s")
+    n_ticks = int(round(sc.duration_s / dt_c))
+    x = initial_world(wm, sc, batch)
+    noisy = wp.noise.enabled
+    windy = wp.wind.enabled
+    qn = NoiseStream(seeds, N_NOISE_QUAD + N_NOISE_ROVER) if noisy else None
+    wn = NoiseStream([s + 1_000_003 for s in seeds], 2 * n_sub) if windy else None
+    gust = np.zeros((batch, 2))
+    rec: dict[str, list[F64]] = {k: [] for k in (
+        "quad_pos_m", "quad_vel_m_s", "rover_pos_m", "rover_yaw_rad", "quad_setpoint",
+        "rover_cmd", "follower_ref_m", "force_est_n", "force_true_n", "leader_pos_est_m",
+        "leader_vel_est_m_s", "role", "quad_path_m", "rover_path_m")}
+    state: cc.CoreState | None = None
+    prev_sp = world.hold_inputs(x, wm).setpoint
+    for k in range(n_ticks + 1):
+        t = k * dt_c
+        draws = qn.next() if qn is not None else None
+        tel_q = sense.quad_telemetry(x, prev_sp, wm, None if draws is None
+                                     else draws[:, :N_NOISE_QUAD])
+        tel_r = sense.rover_telemetry(x, wm, None if draws is None
+                                      else draws[:, N_NOISE_QUAD:])
+        if sc.roles.trigger == "schedule":
+            role = roles.scheduled_role(t, sc.roles.switch_times_s, sc.roles.initial_role, batch)
+        else:
+            role = roles.obstacle_role(scenario.obstacle_detected(x[:, world.ROVER_XY], sc))
+        mission = np.broadcast_to(mission_row(sc, t), (batch, 7)).copy()
+        inp = cc.CoreInputs(quad=tel_q, rover=tel_r, role=role, quad_mission=mission)
+        if on_tick is not None:
+            on_tick(t, inp)
+        if state is None:
+            state = cc.initial_state(d, inp, t)
+        state, out = cc.step(state, inp, t, d)
+        rp, rv = sc.rover_path.at(t)
+        rover_cmd = np.where(out.rover_cmd_active[:, None], out.rover_cmd,
+                             rover_leader_command(tel_r, rp, rv, cp))
+        rec["quad_pos_m"].append(x[:, world.QUAD_POS].copy())
+        rec["quad_vel_m_s"].append(x[:, world.QUAD_VEL].copy())
+        rec["rover_pos_m"].append(x[:, world.ROVER_XY].copy())
+        rec["rover_yaw_rad"].append(x[:, world.ROVER.start + rover.RTHETA].copy())
+        rec["quad_setpoint"].append(out.quad_setpoint)
+        rec["rover_cmd"].append(rover_cmd)
+        rec["follower_ref_m"].append(out.follower_ref_m)
+        rec["force_est_n"].append(out.force_on_quad_n)
+        rec["force_true_n"].append(world.tether_force_on_quad_n(x, wm))
+        rec["leader_pos_est_m"].append(out.leader_pos_m)
+        rec["leader_vel_est_m_s"].append(out.leader_vel_m_s)
+        rec["role"].append(out.role)
+        rec["quad_path_m"].append(mission[0, :2])
+        rec["rover_path_m"].append(rp)
+        if k == n_ticks:
+            break
+        u = world.Inputs(setpoint=out.quad_setpoint, rover_cmd=rover_cmd,
+                         wind_m_s=np.zeros((batch, 3)))
+        wdraw = wn.next() if wn is not None else None
+        for j in range(n_sub):
+            if wdraw is not None:
+                gust = world.wind_gust_update(gust, dt_p, wm, wdraw[:, 2 * j:2 * j + 2])
+                u = dataclasses.replace(u, wind_m_s=world.wind_vector(gust, wm))
+            x = world.step(x, u, dt_p, wm)
+        prev_sp = out.quad_setpoint
+    return LoopResult(t_s=np.arange(n_ticks + 1) * dt_c, variant=cp.variant,
+                      **{k: np.stack(v) for k, v in rec.items()})
