@@ -156,11 +156,11 @@ def run(sc: scenario.Scenario, wp: WorldParams, cp: cc.CoreParams, *, batch: int
     wm = world.build(wp)
     d = cc.design(cp)
     dt_c, dt_p = cp.control_dt_s, wp.physics_dt_s
-    n_sub = int(round(dt_c / dt_p))
+    n_sub = round(dt_c / dt_p)
     if abs(n_sub * dt_p - dt_c) > 1e-12:
         raise ParameterError(f"control period {dt_c} s is not a multiple of the physics step "
                              f"{dt_p} s")
-    n_ticks = int(round(sc.duration_s / dt_c))
+    n_ticks = round(sc.duration_s / dt_c)
     x = initial_world(wm, sc, batch)
     noisy = wp.noise.enabled
     windy = wp.wind.enabled

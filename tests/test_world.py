@@ -161,7 +161,8 @@ def test_lqr_i_tracks_1m_steps_without_steady_state_error(axis):
     assert abs(y[-1] - 1.0) < 1e-3
     assert np.abs(y[t > 30.0] - 1.0).max() < 1e-3      # settled: < 1 mm
     rise, overshoot = _step_info(t, y, 1.0)
-    print(f"\n{'xyz'[axis]} step 1 m: rise time (10-90 %) {rise:.2f} s, overshoot {overshoot:.1f} %")
+    print(f"\n{'xyz'[axis]} step 1 m: rise time (10-90 %) {rise:.2f} s, "
+          f"overshoot {overshoot:.1f} %")
 
 
 def test_tether_law():

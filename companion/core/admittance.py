@@ -75,7 +75,9 @@ def step(state: F64, force_n: F64, desired_vel_m_s: F64, d: AdmittanceDesign) ->
     u = np.stack([force_n, desired_vel_m_s], axis=2)           # (b, 2 axes, 2 inputs)
     phi = d.phi[:, None]                                        # same for both axes
     gamma = d.gamma[:, None]
-    return (phi * state[:, :, None, :]).sum(axis=3) + (gamma * u[:, :, None, :]).sum(axis=3)
+    out: F64 = ((phi * state[:, :, None, :]).sum(axis=3)
+                + (gamma * u[:, :, None, :]).sum(axis=3))
+    return out
 
 
 def reference(state: F64) -> tuple[F64, F64]:

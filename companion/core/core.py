@@ -14,7 +14,8 @@ Per tick, for every batch element (a single vehicle pair is a batch of one):
    reference when it follows) and the rover's ``cmd_vel`` (when it follows; when it leads its
    own planner drives it and the core sends nothing).
 
-At a role switch the new follower's admittance starts from where the vehicle is
+At a role switch the new follower's admittance starts from where its command was — the last
+setpoint for the quad, the odometry for the velocity-commanded rover —
 (:attr:`CoreParams.handover` ``"bumpless"``), or keeps the previous follower's reference as the
 paper's simulation evidently did (``"paper"``: the jump of its Fig. 4c).
 
@@ -132,6 +133,8 @@ class CoreState:
     est: estimators.EstimatorState
     m28: F64
     role: Roles
+    quad_sp: F64
+    """The last quad setpoint sent ``(b, 7)``: a bumpless handover continues from it."""
     t_s: float
 
 
@@ -185,7 +188,7 @@ def initial_state(d: CoreDesign, inp: CoreInputs, now_s: float) -> CoreState:
         adm=admittance.reset(pos[:, :2], vel),
         est=est,
         m28=method28.reset(inp.quad.pos_m[:, :2], inp.quad.vel_m_s[:, :2]),
-        role=inp.role.copy(), t_s=now_s)
+        role=inp.role.copy(), quad_sp=inp.quad_mission.copy(), t_s=now_s)
 
 
 def step(state: CoreState, inp: CoreInputs, now_s: float,
@@ -210,18 +213,25 @@ def step(state: CoreState, inp: CoreInputs, now_s: float,
     # 4. follower admittance (eqs. 40–41)
     adm_state = state.adm
     if p.handover == "bumpless":
-        adm_state = np.where(switched[:, None, None], admittance.reset(pos_f[:, :2], vel_f),
+        # the new follower's reference starts where its command was: the last setpoint for the
+        # quad (its autopilot sees no step), the odometry for the velocity-commanded rover
+        start_pos = np.where(quad_follows[:, None], state.quad_sp[:, 0:2], pos_f[:, :2])
+        start_vel = np.where(quad_follows[:, None], state.quad_sp[:, 3:5], vel_f)
+        adm_state = np.where(switched[:, None, None], admittance.reset(start_pos, start_vel),
                              adm_state)
     desired_vel = (leader_vel if p.variant == "with_velocity_estimation"
                    else np.zeros_like(leader_vel))
-    adm_state = admittance.step(adm_state, f_follower[:, :2], desired_vel, d.adm)
+    # the reference sent now is the state at this tick (held over the coming period); the
+    # force measured now drives the state to the next tick (strictly proper, so a freshly
+    # reset reference goes out unchanged: the handover is continuous)
     ref_pos, ref_vel = admittance.reference(adm_state)
+    adm_state = admittance.step(adm_state, f_follower[:, :2], desired_vel, d.adm)
     # 5a. the quad: mission when leading ([28]: through its leader admittance), else follow
     m28_state = state.m28
     quad_leads = role == QUAD_LEADS
     became_leader = switched & quad_leads
     m28_state = np.where(became_leader[:, None, None],
-                         method28.reset(q.pos_m[:, :2], q.vel_m_s[:, :2]), m28_state)
+                         method28.reset(state.quad_sp[:, 0:2], state.quad_sp[:, 3:5]), m28_state)
     leader_sp = inp.quad_mission.copy()
     if p.variant == "method_28":
         m28_state = method28.step(m28_state, f_quad[:, :2], inp.quad_mission[:, :2], d.m28)
@@ -238,7 +248,7 @@ def step(state: CoreState, inp: CoreInputs, now_s: float,
     rover_active = quad_leads
     rover_cmd = np.where(rover_active[:, None], twist, 0.0)
     new_state = CoreState(eso_x=eso_x, eso_u=eso_u, adm=adm_state, est=est, m28=m28_state,
-                          role=role.copy(), t_s=now_s)
+                          role=role.copy(), quad_sp=quad_sp, t_s=now_s)
     out = CoreOutputs(quad_setpoint=quad_sp, rover_cmd=rover_cmd, rover_cmd_active=rover_active,
                       force_on_quad_n=f_quad, leader_pos_m=leader_pos, leader_vel_m_s=leader_vel,
                       follower_ref_m=ref_pos, role=role.copy())

@@ -118,7 +118,8 @@ def continuous_model(p: QuadParams, model: EsoModel) -> tuple[F64, F64, F64]:
 def observer_poles(ep: EsoParams) -> F64:
     """The 15 continuous observer poles [1/s]: −k·ω_t·(1 + spread·i), i = 0…14."""
     base = ep.pole_factor * ep.tracking_bandwidth_rad_s
-    return -base * (1.0 + ep.pole_spread * np.arange(N_ESO))
+    poles: F64 = -base * (1.0 + ep.pole_spread * np.arange(N_ESO, dtype=float))
+    return poles
 
 
 def design(p: QuadParams, ep: EsoParams, dt_s: float) -> EsoDesign:
@@ -182,7 +183,8 @@ def initial_estimate(y: F64) -> F64:
 
 
 def _rowwise(mat: F64, v: F64) -> F64:
-    return (mat * v[:, None, :]).sum(axis=2)   # same bits alone or in a batch
+    out: F64 = (mat * v[:, None, :]).sum(axis=2)   # same bits alone or in a batch
+    return out
 
 
 def step(x_hat: F64, u_prev: F64, y: F64, d: EsoDesign) -> F64:

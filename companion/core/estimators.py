@@ -85,7 +85,8 @@ class EstimatorState:
 
 def position_eq48(force_on_follower_n: F64, follower_pos_m: F64, tp: TetherParams) -> F64:
     """x̃ = F/k_c + x (eq. 48), horizontal ``(batch, 2)`` [m]."""
-    return force_on_follower_n[:, :2] / col(tp.stiffness_n_m) + follower_pos_m[:, :2]
+    out: F64 = force_on_follower_n[:, :2] / col(tp.stiffness_n_m) + follower_pos_m[:, :2]
+    return out
 
 
 def position_geometric(force_on_follower_n: F64, follower_pos_m: F64, tp: TetherParams,
@@ -97,7 +98,8 @@ def position_geometric(force_on_follower_n: F64, follower_pos_m: F64, tp: Tether
     unit = np.divide(force_on_follower_n, mag[:, None], out=np.zeros_like(force_on_follower_n),
                      where=taut[:, None])
     length = vec(tp.rest_length_m) + mag / vec(tp.stiffness_n_m)
-    return follower_pos_m + np.where(taut, length, 0.0)[:, None] * unit
+    out: F64 = follower_pos_m + np.where(taut, length, 0.0)[:, None] * unit
+    return out
 
 
 def _transition(dt_s: float) -> F64:

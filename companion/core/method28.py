@@ -80,12 +80,14 @@ def guide_force_n(state: F64, mission_pos_m: F64, p: Method28Params) -> F64:
     """K_H·e_R with |·| ≤ guide_force_max_n, ``(batch, 2)`` [N]."""
     f = p.guide_gain_n_m * (mission_pos_m - state[:, :, 0])
     mag = np.linalg.norm(f, axis=1, keepdims=True)
-    return f * np.minimum(1.0, p.guide_force_max_n / np.maximum(mag, 1e-12))
+    out: F64 = f * np.minimum(1.0, p.guide_force_max_n / np.maximum(mag, 1e-12))
+    return out
 
 
 def step(state: F64, force_on_leader_n: F64, mission_pos_m: F64, d: Method28Design) -> F64:
     """Advance one period: ``state`` ``(b, 2, 2)``, the cable force on the leader ``(b, 2)`` [N],
     the mission reference ``(b, 2)`` [m]."""
     total = force_on_leader_n + guide_force_n(state, mission_pos_m, d.params)
-    return (np.einsum("ij,baj->bai", d.phi, state)
-            + d.gamma[None, None, :, 0] * total[:, :, None])
+    out: F64 = (np.einsum("ij,baj->bai", d.phi, state)
+                + d.gamma[None, None, :, 0] * total[:, :, None])
+    return out
