@@ -137,3 +137,34 @@ def experiment_figures(sc: scenario.Scenario, results: Mapping[str, loop.LoopRes
     if sc.name == "transient":
         out.append(transient(sc, results, out_dir / "transient.png"))
     return out
+
+
+def sweep_heatmaps(rows: list[dict], out_dir: Path) -> list[Path]:
+    """Figs. 6b–c: mean RMS and sync index over the (m_v, c_v) grid."""
+    from sitl import sweep  # local: figures is imported by sweep's caller, not the reverse
+
+    paths = []
+    for key, label, cmap in (("rms_m", "RMS of position error [m]", "viridis"),
+                             ("sync_index", "sync index R (eq. 50) [-]", "viridis")):
+        m_vs, c_vs, grid = sweep.grid_means(rows, key)
+        fig, ax = plt.subplots(figsize=(6.5, 5.2))
+        im = ax.imshow(grid, origin="lower", aspect="auto", cmap=cmap,
+                       extent=(min(c_vs) - 0.5, max(c_vs) + 0.5, min(m_vs) - 0.5,
+                               max(m_vs) + 0.5))
+        fig.colorbar(im, ax=ax, label=label)
+        if key == "rms_m":
+            i, j = np.unravel_index(np.nanargmin(grid), grid.shape)
+            ax.plot(c_vs[j], m_vs[i], "r*", ms=12, label=f"min RMS {grid[i, j]:.3f} m")
+            mask, _ = sweep.feasible_region(grid)
+            ax.contour(c_vs, m_vs, mask.astype(float), levels=[0.5], colors="w",
+                       linewidths=1.2)
+            ax.legend(loc="upper right", fontsize=8)
+        ax.set_xlabel("c_v [N·s/m]")
+        ax.set_ylabel("m_v [kg]")
+        ax.set_title(f"obstacle course sweep: {key} (mean of repeats)")
+        fig.tight_layout()
+        p = out_dir / f"sweep_{key}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths

@@ -145,11 +145,46 @@ def initial_world(wm: world.WorldModel, sc: scenario.Scenario, batch: int) -> F6
     return world.initial_state(wm, batch, q0, np.array([[r0[0], r0[1], heading]]))
 
 
+RECORD_ALL = ("quad_pos_m", "quad_vel_m_s", "rover_pos_m", "rover_yaw_rad", "quad_setpoint",
+              "rover_cmd", "follower_ref_m", "force_est_n", "force_true_n", "leader_pos_est_m",
+              "leader_vel_est_m_s", "role", "quad_path_m", "rover_path_m")
+RECORD_POSITIONS = ("quad_pos_m", "rover_pos_m", "role")
+"""What the RMS and sync metrics need: a sweep records only these."""
+
+
+def _recorded(name: str, x: F64, out: cc.CoreOutputs, rover_cmd: F64, mission: F64,
+              rover_path_pos: F64, wm: world.WorldModel) -> F64:
+    """The value of record field ``name`` at this tick."""
+    if name == "quad_pos_m":
+        return x[:, world.QUAD_POS].copy()
+    if name == "quad_vel_m_s":
+        return x[:, world.QUAD_VEL].copy()
+    if name == "rover_pos_m":
+        return x[:, world.ROVER_XY].copy()
+    if name == "rover_yaw_rad":
+        return x[:, world.ROVER.start + rover.RTHETA].copy()
+    if name == "force_true_n":
+        return world.tether_force_on_quad_n(x, wm)
+    if name == "rover_cmd":
+        return rover_cmd
+    if name == "quad_path_m":
+        return mission[0, :2]
+    if name == "rover_path_m":
+        return rover_path_pos
+    field = {"quad_setpoint": "quad_setpoint", "follower_ref_m": "follower_ref_m",
+             "force_est_n": "force_on_quad_n", "leader_pos_est_m": "leader_pos_m",
+             "leader_vel_est_m_s": "leader_vel_m_s", "role": "role"}[name]
+    value: F64 = getattr(out, field)
+    return value
+
+
 def run(sc: scenario.Scenario, wp: WorldParams, cp: cc.CoreParams, *, batch: int = 1,
         seeds: Sequence[int] | None = None,
-        on_tick: Callable[[float, cc.CoreInputs], None] | None = None) -> LoopResult:
+        on_tick: Callable[[float, cc.CoreInputs], None] | None = None,
+        record: Sequence[str] = RECORD_ALL) -> LoopResult:
     """Run ``sc`` for every element of a (possibly batched) parameter set. ``seeds`` per element
-    (default ``sc.seed`` for all). ``on_tick`` sees each tick's core inputs (for tests)."""
+    (default ``sc.seed`` for all). ``on_tick`` sees each tick's core inputs (for tests).
+    ``record`` names the :class:`LoopResult` fields to keep (others are empty arrays)."""
     seeds = list(seeds) if seeds is not None else [sc.seed] * batch
     if len(seeds) != batch:
         raise ValueError(f"{len(seeds)} seeds for a batch of {batch}")
@@ -167,10 +202,11 @@ def run(sc: scenario.Scenario, wp: WorldParams, cp: cc.CoreParams, *, batch: int
     qn = NoiseStream(seeds, N_NOISE_QUAD + N_NOISE_ROVER) if noisy else None
     wn = NoiseStream([s + 1_000_003 for s in seeds], 2 * n_sub) if windy else None
     gust = np.zeros((batch, 2))
-    rec: dict[str, list[F64]] = {k: [] for k in (
-        "quad_pos_m", "quad_vel_m_s", "rover_pos_m", "rover_yaw_rad", "quad_setpoint",
-        "rover_cmd", "follower_ref_m", "force_est_n", "force_true_n", "leader_pos_est_m",
-        "leader_vel_est_m_s", "role", "quad_path_m", "rover_path_m")}
+    unknown = set(record) - set(RECORD_ALL)
+    if unknown:
+        raise ValueError(f"unknown record fields {sorted(unknown)}")
+    rec: dict[str, list[F64]] = {k: [] for k in RECORD_ALL}
+    keep = set(record)
     state: cc.CoreState | None = None
     prev_sp = world.hold_inputs(x, wm).setpoint
     for k in range(n_ticks + 1):
@@ -194,20 +230,8 @@ def run(sc: scenario.Scenario, wp: WorldParams, cp: cc.CoreParams, *, batch: int
         rp, rv = sc.rover_path.at(t)
         rover_cmd = np.where(out.rover_cmd_active[:, None], out.rover_cmd,
                              rover_leader_command(tel_r, rp, rv, cp))
-        rec["quad_pos_m"].append(x[:, world.QUAD_POS].copy())
-        rec["quad_vel_m_s"].append(x[:, world.QUAD_VEL].copy())
-        rec["rover_pos_m"].append(x[:, world.ROVER_XY].copy())
-        rec["rover_yaw_rad"].append(x[:, world.ROVER.start + rover.RTHETA].copy())
-        rec["quad_setpoint"].append(out.quad_setpoint)
-        rec["rover_cmd"].append(rover_cmd)
-        rec["follower_ref_m"].append(out.follower_ref_m)
-        rec["force_est_n"].append(out.force_on_quad_n)
-        rec["force_true_n"].append(world.tether_force_on_quad_n(x, wm))
-        rec["leader_pos_est_m"].append(out.leader_pos_m)
-        rec["leader_vel_est_m_s"].append(out.leader_vel_m_s)
-        rec["role"].append(out.role)
-        rec["quad_path_m"].append(mission[0, :2])
-        rec["rover_path_m"].append(rp)
+        for name in keep:
+            rec[name].append(_recorded(name, x, out, rover_cmd, mission, rp, wm))
         if k == n_ticks:
             break
         u = world.Inputs(setpoint=out.quad_setpoint, rover_cmd=rover_cmd,
@@ -220,4 +244,4 @@ def run(sc: scenario.Scenario, wp: WorldParams, cp: cc.CoreParams, *, batch: int
             x = world.step(x, u, dt_p, wm)
         prev_sp = out.quad_setpoint
     return LoopResult(t_s=np.arange(n_ticks + 1) * dt_c, variant=cp.variant,
-                      **{k: np.stack(v) for k, v in rec.items()})
+                      **{k: np.stack(v) if v else np.empty(0) for k, v in rec.items()})
