@@ -11,7 +11,7 @@ from companion.core.params import QuadParams, TetherParams, WorldParams, stack
 from sitl import world
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tools.reference_world import ScalarWorld  # noqa: E402
+from tools.reference_world import ScalarWorld
 
 
 def test_batched_world_equals_scalar_reference_to_1e9():
