@@ -88,7 +88,9 @@ class ScalarWorld:
         v_r = min(max(rv + self.half * w_cmd, -self.wmax), self.wmax)
         v_l = min(max(rv - self.half * w_cmd, -self.wmax), self.wmax)
         vg = 0.5 * (v_r + v_l)
-        return ([dphi, ddphi, dth, ddth, dpsi, ddpsi, vx, ax, vy, ay, vz, az, *dom, *dxi, vg * math.cos(rth), vg * math.sin(rth), (v_r - v_l) / (2.0 * self.half), self.kv * (v_cmd - rv)])
+        return [dphi, ddphi, dth, ddth, dpsi, ddpsi, vx, ax, vy, ay, vz, az, *dom, *dxi,
+                vg * math.cos(rth), vg * math.sin(rth), (v_r - v_l) / (2.0 * self.half),
+                self.kv * (v_cmd - rv)]
 
     def step(self, x: Sequence[float], sp: Sequence[float], cmd: Sequence[float],
              dt: float) -> list[float]:
