@@ -1,0 +1,184 @@
+"""One way to build a Zenoh session configuration from command-line flags.
+
+Shared by every skyleash process that opens a Zenoh session (the SITL rover node now, the
+companion later), so that the flags, defaults and safety overrides cannot drift apart.
+
+Zenoh 1.x's built-in defaults are unsafe for us (``../shared/reference/tether-ros-zenoh.md``
+§4, ``reliability.md`` §5): a peer listens on ``tcp/[::]:0`` (every interface), multicast
+scouting is on, and the link lease is 10 s, so a silent peer is noticed only after ~10 s.
+Without a configuration file we therefore set, explicitly:
+
+- ``mode`` = ``peer`` (an embedded peer: no router needed on one machine);
+- ``listen/endpoints`` = the caller's loopback default (peer and router modes only; a client
+  never listens);
+- ``scouting/multicast/enabled`` = false;
+- ``transport/link/tx/lease`` = 1000 ms (keep-alive every lease/4 = 250 ms), so a frozen or
+  unplugged peer is dropped, and its liveliness tokens deleted, in about one second.
+
+With ``--zenoh-config FILE.json5`` the file is the base and *none* of those defaults is
+applied: a deployment file says what it means (for example a TLS router address and an ACL).
+Flags given explicitly (``--zenoh-mode``, ``--zenoh-listen``, ``--zenoh-connect``,
+``--zenoh-lease-ms``, ``--zenoh-multicast-scouting``) override the file in both cases, as in
+zenoh-python's ``examples/common/common.py``.
+
+:func:`config_entries` is pure (flags → ``(key, JSON5 value)`` pairs) and is what the tests
+check; :func:`build_config` turns them into a :class:`zenoh.Config` without opening anything.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+MODES = ("peer", "client", "router")
+DEFAULT_LEASE_MS = 1000
+"""Link lease [ms]: a silent peer is declared gone after about this long (reliability.md §5.5:
+992 ms measured with 1000, 9 991 ms with Zenoh's default 10 000)."""
+
+
+class ZenohConfigError(ValueError):
+    """Flags or a configuration file that cannot make a session (our configuration's fault)."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ZenohOptions:
+    """What the ``--zenoh-*`` flags say; ``None`` means "not given"."""
+
+    mode: str | None = None
+    """``peer``, ``client`` or ``router``; without a file, ``None`` means ``peer``."""
+    listen: tuple[str, ...] | None = None
+    """Endpoints to listen on (``tcp/127.0.0.1:7448``); ``None`` = the caller's default."""
+    connect: tuple[str, ...] = ()
+    """Endpoints to connect to (a router, or another peer)."""
+    config_file: str | None = None
+    """A Zenoh JSON5 configuration file used as the base."""
+    lease_ms: int | None = None
+    """``transport/link/tx/lease`` [ms]; ``None`` = :data:`DEFAULT_LEASE_MS` without a file,
+    the file's value with one."""
+    multicast_scouting: bool | None = None
+    """``scouting/multicast/enabled``; ``None`` = off without a file, the file's with one."""
+
+    def __post_init__(self) -> None:
+        if self.mode is not None and self.mode not in MODES:
+            raise ZenohConfigError(f"zenoh mode must be one of {MODES}, got {self.mode!r}")
+        if self.lease_ms is not None and not (
+            isinstance(self.lease_ms, int) and self.lease_ms > 0
+        ):
+            raise ZenohConfigError(f"lease_ms must be a positive int, got {self.lease_ms!r}")
+        for name in ("listen", "connect"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            value = tuple(value)
+            object.__setattr__(self, name, value)
+            for ep in value:
+                if not isinstance(ep, str) or "/" not in ep:
+                    raise ZenohConfigError(
+                        f"zenoh {name} endpoint must look like tcp/HOST:PORT, got {ep!r}")
+
+
+def config_entries(opts: ZenohOptions, default_listen: Sequence[str]) -> list[tuple[str, str]]:
+    """The ``(config path, JSON5 value)`` pairs to insert over the base configuration.
+
+    Pure.  ``default_listen`` is used in peer/router mode when no file and no ``--zenoh-listen``
+    is given.  Raises :class:`ZenohConfigError` for a client with nothing to connect to (and
+    no file that could name one) or a client asked to listen.
+    """
+    has_file = opts.config_file is not None
+    out: list[tuple[str, str]] = []
+    mode = opts.mode if opts.mode is not None else (None if has_file else "peer")
+    if mode is not None:
+        out.append(("mode", json.dumps(mode)))
+    if mode == "client":
+        if opts.listen:
+            raise ZenohConfigError("a zenoh client does not listen; drop --zenoh-listen or "
+                                   "use --zenoh-mode peer")
+        if not opts.connect and not has_file:
+            raise ZenohConfigError("--zenoh-mode client needs --zenoh-connect ENDPOINT (the "
+                                   "router), since multicast scouting is off")
+    elif opts.listen is not None:
+        out.append(("listen/endpoints", json.dumps(list(opts.listen))))
+    elif not has_file:
+        out.append(("listen/endpoints", json.dumps(list(default_listen))))
+    if opts.connect:
+        out.append(("connect/endpoints", json.dumps(list(opts.connect))))
+    if opts.multicast_scouting is not None:
+        out.append(("scouting/multicast/enabled", json.dumps(opts.multicast_scouting)))
+    elif not has_file:
+        out.append(("scouting/multicast/enabled", "false"))
+    if opts.lease_ms is not None:
+        out.append(("transport/link/tx/lease", str(opts.lease_ms)))
+    elif not has_file:
+        out.append(("transport/link/tx/lease", str(DEFAULT_LEASE_MS)))
+    return out
+
+
+def build_config(opts: ZenohOptions, default_listen: Sequence[str]) -> zenoh.Config:
+    """A :class:`zenoh.Config` from the options (module docstring); opens nothing.
+
+    Raises :class:`ZenohConfigError` for bad options or an unreadable/invalid file.
+    """
+    entries = config_entries(opts, default_listen)
+    if opts.config_file is not None:
+        path = Path(opts.config_file)
+        if not path.is_file():
+            raise ZenohConfigError(f"zenoh config file {path} does not exist")
+        try:
+            cfg = zenoh.Config.from_file(str(path))
+        except Exception as e:  # zenoh raises its own ZError for parse errors
+            raise ZenohConfigError(f"zenoh config file {path}: {e}") from e
+    else:
+        cfg = zenoh.Config()
+    for key, value in entries:
+        try:
+            cfg.insert_json5(key, value)
+        except Exception as e:
+            raise ZenohConfigError(f"zenoh config {key}={value}: {e}") from e
+    return cfg
+
+
+# --- command-line flags ----------------------------------------------------------------------
+
+
+def add_zenoh_arguments(parser: Any, *, default_listen: str) -> None:
+    """Register the ``--zenoh-*`` flags on an argparse parser (or argument group).
+
+    ``default_listen`` is shown in the help; it applies when neither ``--zenoh-listen`` nor
+    ``--zenoh-config`` is given (peer and router modes).
+    """
+    parser.add_argument("--zenoh-mode", choices=MODES, default=None,
+                        help="Zenoh session mode; None: peer, or the config file's")
+    parser.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT", default=None,
+                        help=f"endpoint to listen on, repeatable; None: {default_listen}, "
+                        "or the config file's")
+    parser.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT", default=None,
+                        help="endpoint to connect to (router or peer), repeatable")
+    parser.add_argument("--zenoh-config", metavar="FILE.json5", default=None,
+                        help="Zenoh configuration file used as the base (then no skyleash "
+                        "defaults are applied; the other --zenoh-* flags still override it)")
+    parser.add_argument("--zenoh-lease-ms", type=int, default=None, metavar="MS",
+                        help=f"link lease: a silent peer is dropped after about this long; "
+                        f"None: {DEFAULT_LEASE_MS}, or the config file's")
+    parser.add_argument("--zenoh-multicast-scouting", action="store_true", default=None,
+                        help="enable UDP multicast scouting; None: off, or the config file's")
+
+
+def options_from_args(args: Any) -> ZenohOptions:
+    """The :class:`ZenohOptions` of parsed ``--zenoh-*`` flags."""
+    return ZenohOptions(
+        mode=args.zenoh_mode,
+        listen=tuple(args.zenoh_listen) if args.zenoh_listen else None,
+        connect=tuple(args.zenoh_connect or ()),
+        config_file=args.zenoh_config,
+        lease_ms=args.zenoh_lease_ms,
+        multicast_scouting=args.zenoh_multicast_scouting,
+    )
+
+
+__all__ = ["DEFAULT_LEASE_MS", "MODES", "ZenohConfigError", "ZenohOptions",
+           "add_zenoh_arguments", "build_config", "config_entries", "options_from_args"]
