@@ -1,0 +1,662 @@
+"""The simulated rover as a ROS 2 robot behind Zenoh: what a real diff-drive rover, reached
+through zenoh-bridge-ros2dds or rmw_zenoh, would take and send, byte for byte.
+
+Two layers, as STYLE rules 1 and 8 ask:
+
+- :class:`RoverCore` is sans-I/O: payloads and the simulated time ``now_s`` in
+  (:meth:`RoverCore.ingest_cmd_vel`), the wheel command written to the host and the samples to
+  publish out (:meth:`RoverCore.tick` → ``list[Outgoing]``), the next deadline on request.  No
+  Zenoh, no clock, no thread: tests drive it with a manual clock.
+- :class:`RoverNode` is the thin Zenoh adapter around it: one session, a liveliness token,
+  one subscriber (a ``RingChannel`` drained with ``try_recv()`` at each tick, so no callback of
+  ours runs on Zenoh's threads), the publishers, and the optional rosbag2 recorder.
+
+Behaviour (ros2_control ``diff_drive_controller`` where it has a convention):
+
+- ``cmd_vel`` (``geometry_msgs/Twist``, or ``TwistStamped`` as a Jazzy diff_drive_controller
+  wants) — only ``linear.x`` (forward) and ``angular.z`` (CCW yaw rate) are used, clamped to
+  the rover's speed and turn-rate limits.  The newest accepted command holds until it is
+  ``cmd_vel_timeout_s`` (0.5 s) old, then the wheels are commanded zero.  A command's time is
+  the tick that took it in; for ``TwistStamped`` it is the header stamp if that is earlier (a
+  command that arrives late is as old as its stamp says; a future stamp never extends its
+  life; a zero stamp means "now", as diff_drive_controller does).  Stamps are in the rover's
+  ROS clock: ``clock_origin_ns + now_s``.
+- Rejected payloads (undecodable, wrong length or type, NaN/Inf, missing rmw_zenoh attachment)
+  never touch the wheels; each is counted by kind and logged at most once per kind per second
+  of simulated time.  Nothing a peer sends raises out of :meth:`RoverCore.ingest_cmd_vel`.
+- ``odom`` (``nav_msgs/Odometry``) at ``odom_rate_hz`` (50 Hz): pose in ``odom`` (ENU), twist
+  in ``base_link`` (FLU); the yaw rate is the heading change between samples, as wheel
+  odometry computes it.  Covariances: see :func:`odom_covariances`.
+- ``obstacle_range`` (``sensor_msgs/Range``) at ``range_rate_hz``: distance from the rover's
+  centre to the nearest obstacle surface of the scenario, ``+inf`` if none within range.
+- ``cmd_vel_out`` (``TwistStamped``): the command the wheels got after the deadline and the
+  clamps, every tick — diff_drive_controller's ``publish_limited_velocity`` output, and how an
+  outside observer sees the stop.
+- Leader mode: the rover drives its scenario path with its own planner
+  (:func:`sitl.loop.rover_leader_command`) and ignores ``cmd_vel`` (samples are counted as
+  ``ignored_leader`` and dropped, so on return to follower it stays stopped until a fresh
+  command).  :meth:`RoverCore.set_leader` switches it; ``set_leader(None)`` hands the choice
+  to the scenario's role trigger (schedule or obstacles) until the role arbiter exists.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import logging
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import zenoh
+
+from companion.core import core as cc
+from companion.core import roles
+from companion.core.params import RoverParams
+from companion.core.telemetry import RoverOdometry
+from protocols import frames, ros2
+from protocols.errors import RemoteProtocolError
+from protocols.zenoh_keys import (
+    KeyStyle,
+    RmwAttachment,
+    RoverKeys,
+    RoverTopics,
+    bridge_key,
+    decode_rmw_attachment,
+    encode_rmw_attachment,
+    rmw_zenoh_key,
+    rover_keys,
+)
+from sitl import rover as rover_plant
+from sitl import scenario as scn
+from sitl.loop import rover_leader_command
+
+log = logging.getLogger(__name__)
+
+NS_PER_S = 1_000_000_000
+UNMEASURED_VARIANCE = 1e6
+"""Variance put on what odometry does not measure (z, roll, pitch, vz, wx, wy): the usual
+diff_drive_controller ``*_covariance_diagonal`` convention."""
+VARIANCE_FLOOR = 1e-6
+"""Variance on what the SITL reports exactly (noise off): small but positive, so an EKF that
+inverts the covariance does not divide by zero."""
+
+REASON_STALE = "stale"
+REASON_IGNORED_LEADER = "ignored_leader"
+_EPS_S = 1e-9
+
+
+class HostLike(Protocol):
+    """What the node needs of :class:`sitl.host.WorldHost`."""
+
+    rover_cmd: Any
+
+    def telemetry(self) -> tuple[Any, RoverOdometry]: ...
+
+    def truth(self) -> Any: ...
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RoverNodeParams:
+    """The rover node's configuration: wire, rates, deadline, frames."""
+
+    style: KeyStyle = KeyStyle.BRIDGE
+    """Key convention: zenoh-bridge-ros2dds (``bridge``) or ``rmw_zenoh``."""
+    topics: RoverTopics = dataclasses.field(default_factory=RoverTopics)
+    """Namespace, topic names and the cmd_vel type."""
+    domain_id: int = 0
+    """ROS_DOMAIN_ID (rmw_zenoh keys only)."""
+    cmd_vel_timeout_s: float = 0.5
+    """A command this old [s] is stale and the wheels stop (diff_drive_controller default)."""
+    odom_rate_hz: float = 50.0
+    """Odometry publication rate [Hz] (diff_drive_controller ``publish_rate`` default)."""
+    range_rate_hz: float = 10.0
+    """Obstacle range publication rate [Hz]."""
+    publish_cmd_vel_out: bool = True
+    """Publish the applied command on ``<cmd_vel>_out`` every tick."""
+    clock_origin_ns: int = 0
+    """ROS time [ns] at simulated time 0: 0 is Gazebo-style sim time; the standalone runner
+    uses the wall clock's epoch time at start so stamps look like a real robot's."""
+    odom_frame_id: str = "odom"
+    base_frame_id: str = "base_link"
+    position_sigma_m: float = 0.0
+    """Standard deviation of the odometry position noise the host adds [m] (for the
+    covariance; ``SensorNoiseParams.rover_position_m``)."""
+    heading_sigma_rad: float = 0.0
+    """Standard deviation of the odometry heading noise [rad]
+    (``SensorNoiseParams.rover_heading_rad``)."""
+    range_min_m: float = 0.05
+    """``sensor_msgs/Range.min_range`` [m]."""
+    range_max_m: float = 3.0
+    """``max_range`` [m]: obstacles farther away read ``+inf``; the scenario's
+    ``roles.detection_range_m`` when a scenario is given."""
+    reject_log_period_s: float = 1.0
+    """At most one log line per reject kind per this much simulated time [s]."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "style", KeyStyle(self.style))
+        for name in ("cmd_vel_timeout_s", "odom_rate_hz", "range_rate_hz", "range_min_m",
+                     "range_max_m", "reject_log_period_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"RoverNodeParams.{name} must be finite and > 0, got {v!r}")
+        for name in ("position_sigma_m", "heading_sigma_rad"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"RoverNodeParams.{name} must be finite and >= 0, got {v!r}")
+        if self.range_min_m >= self.range_max_m:
+            raise ValueError("RoverNodeParams.range_min_m must be below range_max_m")
+
+    @property
+    def keys(self) -> RoverKeys:
+        return rover_keys(self.style, self.topics, domain_id=self.domain_id)
+
+    @property
+    def cmd_vel_out_key(self) -> str:
+        topic = f"{self.topics.cmd_vel}_out"
+        if self.style is KeyStyle.BRIDGE:
+            return bridge_key(self.topics.namespace, topic)
+        return rmw_zenoh_key(self.domain_id, self.topics.namespace, topic, ros2.TWIST_STAMPED)
+
+    def ros_topic(self, topic: str) -> str:
+        """Fully qualified ROS name (``/ns/topic``), as ``ros2 bag`` lists it."""
+        return "/" + "/".join(p for p in (self.topics.namespace, topic) if p)
+
+
+@dataclasses.dataclass(frozen=True)
+class Outgoing:
+    """One sample to publish: which topic, its ROS name and type, the CDR bytes, the stamp."""
+
+    topic: str
+    """``odom``, ``obstacle_range``, ``cmd_vel_out`` or ``cmd_vel`` (the last only as a record
+    of an accepted input; :class:`RoverNode` does not publish it)."""
+    ros_name: str
+    typename: str
+    payload: bytes
+    stamp_ns: int
+
+
+def odom_covariances(p: RoverNodeParams, dt_s: float) -> tuple[tuple[float, ...],
+                                                                tuple[float, ...]]:
+    """(pose, twist) row-major 6×6 diagonal covariances of the SITL odometry.
+
+    Pose (x, y, z, roll, pitch, yaw): σ_pos² on x, y and σ_yaw² on yaw (the host's telemetry
+    noise, :data:`VARIANCE_FLOOR` when off); z, roll, pitch are not measured
+    (:data:`UNMEASURED_VARIANCE`).  Twist (vx, vy, vz, wx, wy, wz): vx is the plant's speed
+    (exact, floor); vy is zero by the non-holonomic constraint (floor); vz, wx, wy unmeasured;
+    wz is a heading difference over ``dt_s`` so its variance is 2σ_yaw²/dt².
+    """
+    def diag(d: Sequence[float]) -> tuple[float, ...]:
+        m = np.zeros((6, 6))
+        m[np.diag_indices(6)] = d
+        return tuple(float(v) for v in m.reshape(-1))
+
+    var_pos = max(p.position_sigma_m ** 2, VARIANCE_FLOOR)
+    var_yaw = max(p.heading_sigma_rad ** 2, VARIANCE_FLOOR)
+    var_wz = max(2.0 * p.heading_sigma_rad ** 2 / dt_s ** 2, VARIANCE_FLOOR)
+    u = UNMEASURED_VARIANCE
+    pose = diag([var_pos, var_pos, u, u, u, var_yaw])
+    twist = diag([VARIANCE_FLOOR, VARIANCE_FLOOR, u, u, u, var_wz])
+    return pose, twist
+
+
+def nearest_obstacle_range_m(xy_m: np.ndarray, obstacles: Sequence[scn.Obstacle]) -> float:
+    """Distance [m] from ``xy_m`` (2,) ENU to the nearest obstacle's surface (≥ 0; inf if
+    there is none)."""
+    if not obstacles:
+        return math.inf
+    c = np.asarray([o.center_m for o in obstacles], dtype=float)
+    r = np.asarray([o.radius_m for o in obstacles], dtype=float)
+    d = np.linalg.norm(c - np.asarray(xy_m, float)[None, :2], axis=1) - r
+    return float(max(d.min(), 0.0))
+
+
+class CmdVelGate:
+    """The newest accepted command and its deadline (diff_drive_controller's timeout).
+
+    Pure: times are the caller's simulated seconds.  ``command(now)`` is the held (V, ω) while
+    ``now − t_cmd < timeout`` and zero from ``t_cmd + timeout`` on.
+    """
+
+    def __init__(self, timeout_s: float) -> None:
+        self.timeout_s = timeout_s
+        self._cmd = (0.0, 0.0)
+        self._t_cmd: float | None = None
+
+    def offer(self, forward_m_s: float, yaw_rate_rad_s: float, t_cmd_s: float,
+              now_s: float) -> str | None:
+        """Take a command timed ``t_cmd_s``; returns ``None`` if taken, else why not."""
+        if now_s - t_cmd_s >= self.timeout_s - _EPS_S:
+            return REASON_STALE
+        if self._t_cmd is not None and t_cmd_s < self._t_cmd:
+            return REASON_STALE   # older than the one held (reordered stamped commands)
+        self._cmd = (forward_m_s, yaw_rate_rad_s)
+        self._t_cmd = t_cmd_s
+        return None
+
+    def clear(self) -> None:
+        self._cmd, self._t_cmd = (0.0, 0.0), None
+
+    def deadline(self) -> float | None:
+        """When the held command goes stale [s], or ``None`` if there is none."""
+        return None if self._t_cmd is None else self._t_cmd + self.timeout_s
+
+    def command(self, now_s: float) -> tuple[float, float]:
+        dl = self.deadline()
+        if dl is None or now_s >= dl - _EPS_S:
+            return (0.0, 0.0)
+        return self._cmd
+
+
+class RoverCore:
+    """The sans-I/O rover node (module docstring).
+
+    ``host``: a :class:`sitl.host.WorldHost` or anything with a writable ``rover_cmd`` (2,)
+    [V m/s, ω rad/s], ``telemetry() -> (_, RoverOdometry)`` and ``truth().rover_pose`` (3,).
+    ``scenario`` gives the leader path, the obstacles and the role trigger (optional).
+    """
+
+    def __init__(self, host: HostLike, params: RoverNodeParams | None = None, *,
+                 rover_params: RoverParams | None = None,
+                 scenario: scn.Scenario | None = None) -> None:
+        self.host = host
+        self.params = params if params is not None else RoverNodeParams()
+        self.rover_params = rover_params if rover_params is not None else RoverParams()
+        self.scenario = scenario
+        self.keys = self.params.keys
+        self._core_params = cc.CoreParams(rover=self.rover_params)
+        self.gate = CmdVelGate(self.params.cmd_vel_timeout_s)
+        self._leader_override: bool | None = False
+        self.leader = False
+        """Whether the rover led on the last tick."""
+        self.accepted = 0
+        """cmd_vel samples taken."""
+        self.rejected: dict[str, int] = {}
+        """Samples refused, per kind (the reason before its colon, or ``stale`` /
+        ``ignored_leader``)."""
+        self._log_at: dict[str, float] = {}
+        self._unlogged: dict[str, int] = {}
+        self._last_error: dict[str, str] = {}
+        self._odom_due = 0.0
+        self._range_due = 0.0
+        self._prev_yaw: tuple[float, float] | None = None
+        self._pending: list[Outgoing] = []
+        self.ticks = 0
+
+    # --- inputs ------------------------------------------------------------------------------
+
+    def set_leader(self, leader: bool | None) -> None:
+        """``True``: drive the scenario path, ignore cmd_vel; ``False``: follow cmd_vel;
+        ``None``: let the scenario's role trigger decide each tick (follower without one)."""
+        self._leader_override = leader
+
+    def ingest_cmd_vel(self, payload: bytes | bytearray | memoryview,
+                       attachment: bytes | None, now_s: float) -> str | None:
+        """Offer one cmd_vel sample received by tick ``now_s``.
+
+        Returns ``None`` if accepted, else the reject kind.  Never raises for anything the peer
+        sent: a bad payload is counted and (rate-limited) logged.
+        """
+        key = self.keys.cmd_vel
+        try:
+            if self.keys.needs_attachment:
+                decode_rmw_attachment(attachment, key)
+            if self.params.topics.cmd_vel_type == ros2.TWIST_STAMPED:
+                stamped = ros2.decode_twist_stamped(payload, key)
+                twist = stamped.twist
+                t_cmd = now_s
+                if stamped.stamp_ns != 0:
+                    t_cmd = min(now_s, (stamped.stamp_ns - self.params.clock_origin_ns) / NS_PER_S)
+            else:
+                twist = ros2.decode_twist(payload, key)
+                t_cmd = now_s
+        except RemoteProtocolError as e:
+            return self._reject(e.reason.split(":", 1)[0], str(e), now_s)
+        if self.leader:
+            return self._reject(REASON_IGNORED_LEADER, "cmd_vel while leading", now_s,
+                                warn=False)
+        v, w = twist.linear_flu_m_s[0], twist.angular_flu_rad_s[2]
+        why = self.gate.offer(v, w, t_cmd, now_s)
+        if why is not None:
+            return self._reject(why, f"{key}: command {now_s - t_cmd:.3f} s old", now_s)
+        self.accepted += 1
+        self._pending.append(Outgoing("cmd_vel", self.params.ros_topic(self.params.topics.cmd_vel),
+                                      self.params.topics.cmd_vel_type, bytes(payload),
+                                      self.stamp_ns(now_s)))
+        return None
+
+    def _reject(self, kind: str, detail: str, now_s: float, *, warn: bool = True) -> str:
+        self.rejected[kind] = self.rejected.get(kind, 0) + 1
+        self._unlogged[kind] = self._unlogged.get(kind, 0) + 1
+        self._last_error[kind] = detail
+        last = self._log_at.get(kind)
+        if last is None or now_s - last >= self.params.reject_log_period_s - _EPS_S:
+            n = self._unlogged.pop(kind)
+            (log.warning if warn else log.info)(
+                "cmd_vel rejected (%s) ×%d since last report, %d in all; latest: %s",
+                kind, n, self.rejected[kind], detail)
+            self._log_at[kind] = now_s
+        return kind
+
+    # --- the tick ----------------------------------------------------------------------------
+
+    def stamp_ns(self, now_s: float) -> int:
+        """The rover's ROS clock at simulated time ``now_s`` [ns]."""
+        return self.params.clock_origin_ns + round(now_s * NS_PER_S)
+
+    def _scenario_leads(self, now_s: float, xy_m: np.ndarray) -> bool:
+        sc = self.scenario
+        if sc is None:
+            return False
+        if sc.roles.trigger == "schedule":
+            role = roles.scheduled_role(now_s, sc.roles.switch_times_s, sc.roles.initial_role, 1)
+        else:
+            role = roles.obstacle_role(scn.obstacle_detected(xy_m[None], sc))
+        return bool(np.asarray(role).reshape(-1)[0] == roles.ROVER_LEADS)
+
+    def deadline(self) -> float | None:
+        """When the held cmd_vel goes stale [s] (``None`` if there is none)."""
+        return self.gate.deadline()
+
+    def tick(self, now_s: float) -> list[Outgoing]:
+        """One control tick at simulated time ``now_s`` [s]: choose and write the wheel
+        command to ``host.rover_cmd``, and return what to publish (and record)."""
+        _, odom = self.host.telemetry()
+        xy = np.asarray(odom.pos_m, float).reshape(-1)[:2]
+        yaw = float(np.asarray(odom.yaw_rad).reshape(-1)[0])
+        speed = float(np.asarray(odom.speed_m_s).reshape(-1)[0])
+        override = self._leader_override
+        leader = self._scenario_leads(now_s, xy) if override is None else override
+        if leader and self.scenario is None:
+            raise RuntimeError("leader mode needs a scenario (the path to drive)")
+        if leader and not self.leader:
+            self.gate.clear()
+        self.leader = leader
+        if leader:
+            assert self.scenario is not None
+            p, v = self.scenario.rover_path.at(now_s)
+            cmd = rover_leader_command(odom, p, v, self._core_params)
+        else:
+            cmd = np.asarray([self.gate.command(now_s)], float)
+        cmd = rover_plant.clamp_command(np.asarray(cmd, float).reshape(1, 2), self.rover_params)
+        self.host.rover_cmd = cmd[0].copy()
+
+        out, self._pending = self._pending, []
+        stamp = self.stamp_ns(now_s)
+        if now_s >= self._odom_due - _EPS_S:
+            out.append(self._odometry(now_s, stamp, xy, yaw, speed))
+            self._odom_due = _next_due(self._odom_due, now_s, 1.0 / self.params.odom_rate_hz)
+        if now_s >= self._range_due - _EPS_S:
+            out.append(self._range(stamp, xy))
+            self._range_due = _next_due(self._range_due, now_s, 1.0 / self.params.range_rate_hz)
+        if self.params.publish_cmd_vel_out:
+            applied = ros2.TwistStampedCmd(
+                stamp_ns=stamp, frame_id=self.params.base_frame_id,
+                twist=ros2.TwistCmd.planar(float(cmd[0, 0]), float(cmd[0, 1])))
+            out.append(Outgoing("cmd_vel_out",
+                                self.params.ros_topic(f"{self.params.topics.cmd_vel}_out"),
+                                ros2.TWIST_STAMPED, ros2.encode_twist_stamped(applied), stamp))
+        self.ticks += 1
+        return out
+
+    def _odometry(self, now_s: float, stamp: int, xy: np.ndarray, yaw: float,
+                  speed: float) -> Outgoing:
+        period = 1.0 / self.params.odom_rate_hz
+        if self._prev_yaw is None or now_s <= self._prev_yaw[0]:
+            wz, dt = 0.0, period
+        else:
+            dt = now_s - self._prev_yaw[0]
+            wz = frames.wrap_pi(yaw - self._prev_yaw[1]) / dt
+        self._prev_yaw = (now_s, yaw)
+        pose_cov, twist_cov = odom_covariances(self.params, dt)
+        q = frames.yaw_enu_to_quat_enu_flu(yaw)
+        msg = ros2.OdometryMsg(
+            stamp_ns=stamp, frame_id=self.params.odom_frame_id,
+            child_frame_id=self.params.base_frame_id,
+            position_enu_m=(float(xy[0]), float(xy[1]), 0.0),
+            orientation_enu_flu_wxyz=ros2.quat_wxyz(q),
+            linear_flu_m_s=(speed, 0.0, 0.0), angular_flu_rad_s=(0.0, 0.0, wz),
+            pose_covariance=pose_cov, twist_covariance=twist_cov)
+        return Outgoing("odom", self.params.ros_topic(self.params.topics.odom), ros2.ODOMETRY,
+                        ros2.encode_odometry(msg), stamp)
+
+    def _range(self, stamp: int, odom_xy: np.ndarray) -> Outgoing:
+        obstacles = self.scenario.obstacles if self.scenario is not None else ()
+        if obstacles:
+            # The sensor sees the real obstacles from where the rover really is.
+            xy = np.asarray(self.host.truth().rover_pose, float)[:2]
+        else:
+            xy = odom_xy
+        d = nearest_obstacle_range_m(xy, obstacles)
+        p = self.params
+        reading = math.inf if d > p.range_max_m else (-math.inf if d < p.range_min_m else d)
+        msg = ros2.RangeMsg(stamp_ns=stamp, frame_id=p.base_frame_id,
+                            radiation_type=ros2.RadiationType.INFRARED,
+                            field_of_view_rad=2.0 * math.pi, min_range_m=p.range_min_m,
+                            max_range_m=p.range_max_m, range_m=reading)
+        return Outgoing("obstacle_range", p.ros_topic(p.topics.obstacle_range), ros2.RANGE,
+                        ros2.encode_range(msg), stamp)
+
+
+def _next_due(due: float, now_s: float, period: float) -> float:
+    nxt = due + period
+    # Fell more than a period behind (a slow tick): restart the grid from now, no burst.
+    return nxt if nxt > now_s + _EPS_S else now_s + period
+
+
+# --- rosbag2 recording -----------------------------------------------------------------------
+
+
+def offered_qos() -> Any:
+    """The QoS the rover's publishers offer, as ``ros2 bag`` records it: reliable, volatile,
+    keep-last 10 (rclcpp's default profile, what diff_drive_controller's odom uses), no
+    deadline / lifespan (rmw's "infinite" duration)."""
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+
+    infinite = QosTime(sec=9223372036, nsec=854775807)
+    return Qos(history=QosHistory.KEEP_LAST, depth=10, reliability=QosReliability.RELIABLE,
+               durability=QosDurability.VOLATILE, deadline=infinite, lifespan=infinite,
+               liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=infinite,
+               avoid_ros_namespace_conventions=False)
+
+
+class BagRecorder:
+    """The rover's topics as a rosbag2 (MCAP, metadata version 9) via rosbags' Writer.
+
+    ``path`` is the bag directory; it must not exist yet (as with ``ros2 bag record -o``).
+    Connections are added on the first message of each topic.  Timestamps are the rover's
+    ROS clock at the tick that sent (or, for ``cmd_vel``, took in) the message.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._writer: Any = None
+        self._conns: dict[str, Any] = {}
+        self.counts: dict[str, int] = {}
+
+    def open(self) -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        self._writer.open()
+
+    def write(self, o: Outgoing) -> None:
+        if self._writer is None:
+            return
+        conn = self._conns.get(o.ros_name)
+        if conn is None:
+            conn = self._writer.add_connection(o.ros_name, o.typename,
+                                               typestore=ros2.typestore(),
+                                               offered_qos_profiles=[offered_qos()])
+            self._conns[o.ros_name] = conn
+        self._writer.write(conn, o.stamp_ns, o.payload)
+        self.counts[o.ros_name] = self.counts.get(o.ros_name, 0) + 1
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+
+# --- the Zenoh adapter -----------------------------------------------------------------------
+
+
+class RoverNode:
+    """The SITL rover on a Zenoh session: :class:`RoverCore` plus sockets.
+
+    Integration contract (for ``skyleash-sitl serve`` or any tick-driven loop):
+
+    - Construct with the :class:`sitl.host.WorldHost` the loop owns, and either a
+      :class:`zenoh.Config` (the node opens and closes its own session; build it with
+      :func:`companion.zenoh_config.build_config`) or an open :class:`zenoh.Session` (shared;
+      the node declares its entities on it and leaves it open).  Construction does no I/O.
+    - ``open()`` (or ``with node:``) once before the first tick: opens the session, declares
+      the liveliness token ``<namespace>/alive``, the cmd_vel subscriber and the publishers,
+      and opens the rosbag2 if ``record_dir`` is set.
+    - Call ``tick(now_s)`` once per control tick from the loop's single thread, with the
+      **simulated** time [s] (monotonic, starting near 0), *before* ``host.advance(dt)``:
+      it drains the cmd_vel samples received since the previous tick (never blocks), writes
+      ``host.rover_cmd``, and publishes odom / range / cmd_vel_out when due.  The node never
+      advances the world and never reads the wall clock; odom at 50 Hz needs ticks of at
+      most 20 ms.  ``host.telemetry()`` is called once per tick.
+    - ``set_leader(True | False | None)`` switches leader mode between ticks (the role
+      arbiter's hook).
+    - ``close()`` (or leaving the ``with``) undeclares everything — subscribers see the
+      liveliness token's DELETE — and closes the bag.  Idempotent.
+    - ``accepted`` / ``rejected`` / ``core`` expose the counters and the sans-I/O core.
+    """
+
+    def __init__(self, host: HostLike, link: zenoh.Config | zenoh.Session,
+                 params: RoverNodeParams | None = None, *,
+                 rover_params: RoverParams | None = None,
+                 scenario: scn.Scenario | None = None,
+                 record_dir: str | Path | None = None,
+                 ring_capacity: int = 64) -> None:
+        self.core = RoverCore(host, params, rover_params=rover_params, scenario=scenario)
+        self._link = link
+        self._ring_capacity = ring_capacity
+        self._recorder = BagRecorder(record_dir) if record_dir is not None else None
+        self._session: zenoh.Session | None = None
+        self._own_session = False
+        self._token: Any = None
+        self._sub: Any = None
+        self._pubs: dict[str, Any] = {}
+        self._seq: dict[str, int] = {}
+        self._gid: dict[str, bytes] = {}
+
+    @property
+    def params(self) -> RoverNodeParams:
+        return self.core.params
+
+    @property
+    def accepted(self) -> int:
+        return self.core.accepted
+
+    @property
+    def rejected(self) -> dict[str, int]:
+        return dict(self.core.rejected)
+
+    @property
+    def session(self) -> zenoh.Session | None:
+        return self._session
+
+    def set_leader(self, leader: bool | None) -> None:
+        self.core.set_leader(leader)
+
+    def open(self) -> RoverNode:
+        if self._session is not None:
+            return self
+        if isinstance(self._link, zenoh.Session):
+            self._session, self._own_session = self._link, False
+        else:
+            self._session, self._own_session = zenoh.open(self._link), True
+        try:
+            s = self._session
+            keys = self.core.keys
+            self._token = s.liveliness().declare_token(keys.alive)
+            self._sub = s.declare_subscriber(
+                keys.cmd_vel, zenoh.handlers.RingChannel(self._ring_capacity))
+            topic_keys = {"odom": keys.odom, "obstacle_range": keys.obstacle_range}
+            if self.params.publish_cmd_vel_out:
+                topic_keys["cmd_vel_out"] = self.params.cmd_vel_out_key
+            zid = str(s.info.zid()).encode()
+            for topic, key in topic_keys.items():
+                self._pubs[topic] = s.declare_publisher(
+                    key, encoding=zenoh.Encoding.APPLICATION_CDR,
+                    reliability=zenoh.Reliability.RELIABLE,
+                    congestion_control=zenoh.CongestionControl.DROP,
+                    priority=zenoh.Priority.DATA)
+                self._seq[topic] = 0
+                self._gid[topic] = hashlib.blake2b(zid + key.encode(), digest_size=16).digest()
+            if self._recorder is not None:
+                self._recorder.open()
+        except BaseException:
+            self.close()
+            raise
+        log.info("rover node up: alive=%s cmd_vel=%s odom=%s (%s)", keys.alive, keys.cmd_vel,
+                 keys.odom, keys.style.value)
+        return self
+
+    def __enter__(self) -> RoverNode:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for pub in self._pubs.values():
+            _quietly(pub.undeclare)
+        self._pubs.clear()
+        if self._sub is not None:
+            _quietly(self._sub.undeclare)
+            self._sub = None
+        if self._token is not None:
+            _quietly(self._token.undeclare)
+            self._token = None
+        if self._session is not None and self._own_session:
+            _quietly(self._session.close)
+        self._session = None
+        if self._recorder is not None:
+            self._recorder.close()
+
+    def tick(self, now_s: float) -> None:
+        """One control tick at simulated time ``now_s`` (class docstring)."""
+        if self._sub is not None:
+            while (sample := self._sub.try_recv()) is not None:
+                att = sample.attachment
+                self.core.ingest_cmd_vel(sample.payload.to_bytes(),
+                                         None if att is None else att.to_bytes(), now_s)
+        for o in self.core.tick(now_s):
+            pub = self._pubs.get(o.topic)
+            if pub is not None:
+                if self.core.keys.needs_attachment:
+                    self._seq[o.topic] += 1
+                    att = encode_rmw_attachment(RmwAttachment(
+                        sequence_number=self._seq[o.topic], source_timestamp_ns=o.stamp_ns,
+                        gid=self._gid[o.topic]))
+                    pub.put(o.payload, attachment=att)
+                else:
+                    pub.put(o.payload)
+            if self._recorder is not None:
+                self._recorder.write(o)
+
+
+def _quietly(fn: Any) -> None:
+    # Teardown must go on after one entity fails to undeclare (e.g. a session already closed).
+    try:
+        fn()
+    except Exception as e:
+        log.debug("ignored during close: %s", e)
+
+
+__all__ = ["BagRecorder", "CmdVelGate", "HostLike", "Outgoing", "RoverCore", "RoverNode",
+           "RoverNodeParams", "nearest_obstacle_range_m", "odom_covariances", "offered_qos"]
