@@ -70,9 +70,13 @@ class CoreParams:
     """Admittance state at a role switch (module docstring)."""
     control_dt_s: float = 0.02
     """Control period [s] (50 Hz, the companion's default rate)."""
-    quad_velocity_feedforward: bool = True
-    """Send the admittance velocity Ṙ with the quad follower's position setpoint (the
-    autopilot's loop then tracks the reference's motion, not only its position)."""
+    quad_velocity_feedforward: bool = False
+    """Send the admittance velocity Ṙ with the quad follower's position setpoint. Off by
+    default: it lowers the RMS only marginally at the nominal parameters (circle 0.133 vs
+    0.139 m, validation 0.155 vs 0.157 m) but destabilises the heavier §4.4 admittance
+    (m_v = 5 kg, c_v = 15 N·s/m: transient RMS 5.4 m with it, 0.079 m without), because the
+    leader estimate, built from the quad's instantaneous position and the lagging force
+    estimate, then feeds the quad's own motion back through Ẋ_D."""
     rover_position_gain_1_s: float = 0.0
     """Rover follower: v_cmd = Ṙ + k·(R − p_rover) [1/s]. 0 is the paper's reading (the
     rover's reference is the admittance velocity, R_m,gr = [R_Ẋ R_Ẏ], eq. 47)."""
