@@ -56,6 +56,12 @@ class WorldHost:
                        if params.noise.enabled else None)
         self._wind = NoiseStream([seed + 1_000_003], 2) if params.wind.enabled else None
         self._gust = np.zeros((1, 2))
+        self.motors_on = True
+        """False: the rotors are stopped (disarmed, or landed). The quad then rests on the
+        ground plane z = 0 (or, if it is above it, falls ballistically until it gets there);
+        the world itself has no ground contact and no notion of arming, so this is where the
+        autopilot emulation's "disarmed" becomes physics. True (the default) leaves the
+        world exactly as before, plus a ground plane the quad cannot sink through."""
 
     def hold_here(self) -> None:
         """Setpoint := where the quad is, level, current yaw (a hold / loiter)."""
@@ -64,7 +70,7 @@ class WorldHost:
     def advance(self, dt_s: float) -> None:
         """Integrate ``dt_s`` [s] (a whole number of physics steps) with the inputs held."""
         dt_p = self.params.physics_dt_s
-        n = int(round(dt_s / dt_p))
+        n = round(dt_s / dt_p)
         if n < 1 or abs(n * dt_p - dt_s) > 1e-9:
             raise ValueError(f"advance({dt_s}) is not a whole number of {dt_p} s physics steps")
         wind = np.zeros((1, 3))
@@ -76,7 +82,51 @@ class WorldHost:
             u = world.Inputs(setpoint=self.setpoint[None].copy(),
                              rover_cmd=self.rover_cmd[None].copy(), wind_m_s=wind)
             self.x = world.step(self.x, u, dt_p, self.model)
+            if not self.motors_on:
+                self._rotors_stopped(dt_p)
+            elif self.ground_contact and self.x[0, m.Z] < 0.0:
+                self.x[0, m.Z] = 0.0
+                self.x[0, m.Z_D] = max(0.0, float(self.x[0, m.Z_D]))
         self.t_s += n * dt_p
+
+    ground_contact = False
+    """Clamp the flying quad at z >= 0 (set per instance by the MAVLink serve loop; off by
+    default so the paper's free-space world is unchanged)."""
+
+    def _rotors_stopped(self, dt_s: float) -> None:
+        """Overwrite the quad's rows after a step: resting on the ground with the rotors
+        stopped and the autopilot's integrator cleared, or falling freely while above it."""
+        x = self.x[0]
+        g = float(np.asarray(self.params.quad.gravity_m_s2).reshape(-1)[0])
+        if x[m.Z] > 0.0 and not self.resting():
+            x[m.Z_D] = x[m.Z_D] - g * dt_s
+            x[m.Z] = max(0.0, x[m.Z] + x[m.Z_D] * dt_s)
+            if x[m.Z] > 0.0:
+                x[m.N_STATE:world.QUAD.stop] = 0.0
+                return
+        psi = x[m.PSI]
+        x[:m.N_STATE] = 0.0
+        x[m.X] = self._rest_xy[0] if self._rest_xy is not None else x[m.X]
+        x[m.Y] = self._rest_xy[1] if self._rest_xy is not None else x[m.Y]
+        x[m.PSI] = psi
+        x[m.N_STATE:world.QUAD.stop] = 0.0
+        x[world.INTEG] = 0.0
+        if self._rest_xy is None:
+            self._rest_xy = (float(x[m.X]), float(x[m.Y]))
+
+    _rest_xy: tuple[float, float] | None = None
+
+    def resting(self) -> bool:
+        """Rotors stopped and the quad on the ground (z = 0, not moving)."""
+        return (not self.motors_on and self.x[0, m.Z] <= 0.0
+                and abs(self.x[0, m.Z_D]) < 1e-9)
+
+    def set_motors(self, on: bool) -> None:
+        """Start or stop the rotors (see :attr:`motors_on`); stopping pins x, y where the quad
+        touches down, starting clears that."""
+        if on and not self.motors_on:
+            self._rest_xy = None
+        self.motors_on = on
 
     def telemetry(self) -> tuple[QuadTelemetry, RoverOdometry]:
         """What the autopilot and the rover would report now (with the configured noise)."""
