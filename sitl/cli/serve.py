@@ -1,0 +1,119 @@
+"""``skyleash-sitl serve``: the simulated world behind MAVLink endpoints (docs/sitl-mavlink.md)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from typing import Any
+
+DEFAULT_ENDPOINTS = ("udpout:127.0.0.1:14540", "udpout:127.0.0.1:14550")
+
+
+def _xy(text: str, n: int) -> list[float]:
+    vals = [float(v) for v in text.split(",")]
+    if len(vals) != n:
+        raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("serve", help="run the world behind MAVLink endpoints (PX4 or "
+                       "ArduPilot personality)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--mavlink", action="append", default=None, metavar="URL",
+                   help="endpoint udpout:HOST:PORT | udpin:HOST:PORT | tcpin:HOST:PORT "
+                   f"(repeatable; default {' and '.join(DEFAULT_ENDPOINTS)})")
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
+                   help="which autopilot to behave like")
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
+                       help="advance a tick when the client has answered it (default)")
+    clock.add_argument("--realtime", dest="lockstep", action="store_false",
+                       help="wall clock (MAVSDK, MAVProxy, QGroundControl)")
+    p.add_argument("--speedup", type=float, default=1.0,
+                   help="real-time speed-up factor (also the freewheeling pace in lockstep)")
+    p.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
+                   help="wall seconds to wait for a lockstep answer before carrying on")
+    p.add_argument("--tick", type=float, default=0.02, metavar="S",
+                   help="control tick [s] (a multiple of the 4 ms physics step)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after this much simulated time (default: run until killed)")
+    p.add_argument("--record", default=None, metavar="FILE.tlog",
+                   help="record every frame in and out as a .tlog")
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="world parameter (e.g. tether.rest_length_m=8, wind.steady_x_m_s=2, "
+                   "quad.aero_drag_n_s2_m2=0.05, noise.position_m=0.02) or autopilot "
+                   "parameter (e.g. COM_OF_LOSS_T=0.5); repeatable")
+    p.add_argument("--seed", type=int, default=0, help="seed of sensor noise and gusts")
+    p.add_argument("--truth-rate", type=float, default=10.0, metavar="HZ",
+                   help="SITL-only ground truth (DEBUG_VECT / NAMED_VALUE_FLOAT); 0 = off")
+    p.add_argument("--quad-start", type=lambda s: _xy(s, 2), default=[0.0, 0.0],
+                   metavar="X,Y", help="quad's start on the ground, ENU [m] (home)")
+    p.add_argument("--rover-start", type=lambda s: _xy(s, 3), default=[-1.0, 0.0, 0.0],
+                   metavar="X,Y,YAW", help="rover's start pose, ENU [m, m, rad]")
+    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id")
+    p.add_argument("--log-level", default="INFO", help="logging level")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from companion.core import core as cc
+    from companion.core.params import ParameterError, WorldParams
+    from sitl import scenario
+    from sitl.host import WorldHost
+    from sitl.loop import apply_overrides
+    from sitl.mavlink_autopilot import PARAMS, MavlinkAutopilot, sim_param_values
+    from sitl.mavlink_serve import Server, parse_endpoint
+
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        endpoints = [parse_endpoint(u) for u in (args.mavlink or DEFAULT_ENDPOINTS)]
+        overrides = scenario.parse_overrides(args.param)
+        ap_over = {k: float(v) for k, v in overrides.items() if k in PARAMS[args.autopilot]}
+        world_over = {k: v for k, v in overrides.items() if k not in ap_over}
+        wp, _ = apply_overrides(WorldParams(), cc.CoreParams(), world_over)
+        n = round(args.tick / wp.physics_dt_s)
+        if n < 1 or abs(n * wp.physics_dt_s - args.tick) > 1e-9:
+            raise ValueError(f"--tick {args.tick} is not a multiple of the physics step "
+                             f"{wp.physics_dt_s} s")
+        if args.speedup <= 0:
+            raise ValueError("--speedup must be > 0")
+    except (ValueError, ParameterError, scenario.ScenarioError) as e:
+        print(f"skyleash-sitl serve: {e}", file=sys.stderr)
+        return 2
+    host = WorldHost(wp, np.array([*args.quad_start, 0.0]), np.array(args.rover_start),
+                     seed=args.seed)
+    host.ground_contact = True
+    host.set_motors(False)
+    ap = MavlinkAutopilot(args.autopilot, sysid=args.sysid, param_overrides=ap_over,
+                          sim_values=sim_param_values(wp), unix_epoch_s=time.time(),
+                          truth_rate_hz=args.truth_rate, tick_dt_s=args.tick,
+                          gravity_m_s2=float(np.asarray(wp.quad.gravity_m_s2).reshape(-1)[0]))
+    record = open(args.record, "wb") if args.record else None
+    try:
+        server = Server(host, ap, endpoints, tick_dt_s=args.tick, lockstep=args.lockstep,
+                        speedup=args.speedup, lockstep_timeout_s=args.lockstep_timeout,
+                        record=record)
+        try:
+            server.open()
+        except OSError as e:
+            print(f"skyleash-sitl serve: cannot open endpoint: {e}", file=sys.stderr)
+            return 2
+        logging.getLogger("sitl.mavlink").info(
+            "serving %s personality, %s clock%s", args.autopilot,
+            "lockstep" if args.lockstep else "real-time",
+            f" x{args.speedup:g}" if args.speedup != 1 else "")
+        try:
+            status = server.run(args.duration)
+        finally:
+            server.close()
+        logging.getLogger("sitl.mavlink").info("%s: %s", status.value, server.summary())
+    finally:
+        if record is not None:
+            record.close()
+    return 0

@@ -1,0 +1,427 @@
+"""The adapter that puts the world and the emulated autopilot behind MAVLink sockets.
+
+Single-threaded and tick-driven (STYLE rule 8): one ``selectors`` loop reads every endpoint
+without blocking, hands each decoded message to :class:`sitl.mavlink_autopilot.MavlinkAutopilot`
+at once (so an ACK leaves within one select wake-up, not one tick), and once per control tick
+observes the world, runs the autopilot's tick, sends the streams and advances the physics.
+
+Endpoints (``--mavlink URL``, repeatable; everything on 127.0.0.1 unless a host is named):
+
+- ``udpout:HOST:PORT`` -- PX4 style: the SITL sends to HOST:PORT from an ephemeral port and
+  answers whoever sends to that port.
+- ``udpin:HOST:PORT`` -- listen on HOST:PORT; send to every peer that has spoken (the last 8).
+- ``tcpin:HOST:PORT`` -- ArduPilot SITL style: listen, accept any number of clients.
+
+Every outgoing frame is encoded once and sent on every link (and recorded once); UDP input is
+decoded per datagram (the codec is reset at each datagram boundary, reliability note §0.6).
+
+Clocks:
+
+- **real time** (``--realtime [--speedup K]``): a tick every ``tick_dt / K`` wall seconds.
+- **lockstep** (``--lockstep``): the world advances one tick when the client has answered the
+  current one: a SET_POSITION_TARGET_LOCAL_NED whose ``time_boot_ms`` is at least the
+  ``time_boot_ms`` of that tick's telemetry. Until the first answer the SITL freewheels in
+  real time (so a client can connect, arm and take off); after ``lockstep_timeout`` wall
+  seconds without an answer it logs a warning, carries on with the last command and
+  freewheels again until the client answers a tick.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import logging
+import selectors
+import signal
+import socket
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, BinaryIO
+
+from protocols.mavlink.codec import Codec, Frame
+from protocols.mavlink.tlog import TlogWriter
+from sitl.host import WorldHost
+from sitl.mavlink_autopilot import MavlinkAutopilot, TruthSample
+
+log = logging.getLogger("sitl.mavlink")
+
+MAX_UDP_PEERS = 8
+MAX_TCP_BACKLOG_BYTES = 1 << 20
+
+
+class ExitStatus(enum.Enum):
+    DURATION = "duration reached"
+    INTERRUPTED = "interrupted"
+
+
+@dataclasses.dataclass(frozen=True)
+class Endpoint:
+    kind: str
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"{self.kind}:{self.host}:{self.port}"
+
+
+def parse_endpoint(url: str) -> Endpoint:
+    """``udpout:HOST:PORT`` / ``udpin:HOST:PORT`` / ``tcpin:HOST:PORT`` (also with ``://``);
+    an empty HOST means 127.0.0.1. Raises ValueError with the reason."""
+    s = url.replace("://", ":", 1)
+    parts = s.split(":")
+    if len(parts) != 3 or parts[0] not in ("udpout", "udpin", "tcpin"):
+        raise ValueError(f"bad MAVLink endpoint {url!r}: expected udpout:HOST:PORT, "
+                         "udpin:HOST:PORT or tcpin:HOST:PORT")
+    kind, host, port_s = parts
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise ValueError(f"bad port in {url!r}") from None
+    if not 0 < port < 65536:
+        raise ValueError(f"port out of range in {url!r}")
+    return Endpoint(kind, host or "127.0.0.1", port)
+
+
+class _Link:
+    """One endpoint: its sockets, a decoder per stream, and a send method."""
+
+    def __init__(self, ep: Endpoint) -> None:
+        self.ep = ep
+        self.rx_frames = 0
+        self.bad_frames = 0
+        self.tx_errors = 0
+
+    def sockets(self) -> list[socket.socket]:
+        raise NotImplementedError
+
+    def readable(self, sock: socket.socket) -> list[Frame]:
+        raise NotImplementedError
+
+    def send(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        for s in self.sockets():
+            s.close()
+
+    def _decode(self, codec: Codec, data: bytes, datagram: bool) -> list[Frame]:
+        events = codec.receive_frames(data)
+        if datagram:
+            events += codec.reset()
+        frames = [e for e in events if isinstance(e, Frame)]
+        bad = len(events) - len(frames)
+        if bad:
+            self.bad_frames += bad
+            log.warning("%s: %d undecodable frame(s) dropped", self.ep, bad)
+        self.rx_frames += len(frames)
+        return frames
+
+
+class _UdpLink(_Link):
+    def __init__(self, ep: Endpoint) -> None:
+        super().__init__(ep)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+        self.peers: list[tuple[str, int]] = []
+        if ep.kind == "udpin":
+            self.sock.bind((ep.host, ep.port))
+        else:
+            self.sock.bind(("127.0.0.1" if ep.host.startswith("127.") else "0.0.0.0", 0))
+            self.peers = [(ep.host, ep.port)]
+        self._codec = Codec()
+
+    def sockets(self) -> list[socket.socket]:
+        return [self.sock]
+
+    def readable(self, sock: socket.socket) -> list[Frame]:
+        out: list[Frame] = []
+        for _ in range(256):
+            try:
+                data, addr = sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:   # e.g. ICMP port unreachable from a closed client
+                log.debug("%s: recv: %s", self.ep, exc)
+                break
+            if self.ep.kind == "udpin" and addr not in self.peers:
+                self.peers = ([*self.peers, addr])[-MAX_UDP_PEERS:]
+                log.info("%s: peer %s:%d", self.ep, *addr)
+            out += self._decode(self._codec, data, datagram=True)
+        return out
+
+    def send(self, data: bytes) -> None:
+        for addr in self.peers:
+            try:
+                self.sock.sendto(data, addr)
+            except OSError:
+                self.tx_errors += 1
+
+
+class _TcpInLink(_Link):
+    def __init__(self, ep: Endpoint) -> None:
+        super().__init__(ep)
+        self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.listener.bind((ep.host, ep.port))
+        self.listener.listen(4)
+        self.listener.setblocking(False)
+        self.clients: dict[socket.socket, tuple[Codec, bytearray]] = {}
+        self.on_new_socket: Callable[[socket.socket], None] | None = None
+        self.on_closed_socket: Callable[[socket.socket], None] | None = None
+
+    def sockets(self) -> list[socket.socket]:
+        return [self.listener, *self.clients]
+
+    def readable(self, sock: socket.socket) -> list[Frame]:
+        if sock is self.listener:
+            try:
+                conn, addr = sock.accept()
+            except OSError:
+                return []
+            conn.setblocking(False)
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.clients[conn] = (Codec(), bytearray())
+            log.info("%s: client %s:%d", self.ep, *addr)
+            if self.on_new_socket:
+                self.on_new_socket(conn)
+            return []
+        try:
+            data = sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return []
+        except OSError:
+            data = b""
+        if not data:
+            self._drop(sock)
+            return []
+        return self._decode(self.clients[sock][0], data, datagram=False)
+
+    def _drop(self, sock: socket.socket) -> None:
+        self.clients.pop(sock, None)
+        if self.on_closed_socket:
+            self.on_closed_socket(sock)
+        sock.close()
+        log.info("%s: client gone", self.ep)
+
+    def send(self, data: bytes) -> None:
+        for sock, (_, pending) in list(self.clients.items()):
+            pending += data
+            try:
+                n = sock.send(pending)
+                del pending[:n]
+            except (BlockingIOError, InterruptedError):
+                pass
+            except OSError:
+                self._drop(sock)
+                continue
+            if len(pending) > MAX_TCP_BACKLOG_BYTES:   # a stalled client: drop the backlog
+                self.tx_errors += 1
+                pending.clear()
+
+
+def open_link(ep: Endpoint) -> _Link:
+    return _TcpInLink(ep) if ep.kind == "tcpin" else _UdpLink(ep)
+
+
+@dataclasses.dataclass
+class ServeStats:
+    ticks: int = 0
+    overruns: int = 0
+    lockstep_waits: int = 0
+    lockstep_timeouts: int = 0
+    rx: int = 0
+    tx: int = 0
+    wall_s: float = 0.0
+    sim_s: float = 0.0
+
+
+class Server:
+    """The loop (module docstring). ``tickers`` are called with the simulated time once per
+    tick before the physics advances (e.g. the Zenoh rover node's ``tick``)."""
+
+    def __init__(self, host: WorldHost, autopilot: MavlinkAutopilot, endpoints: Sequence[Endpoint],
+                 *, tick_dt_s: float = 0.02, lockstep: bool = False, speedup: float = 1.0,
+                 lockstep_timeout_s: float = 1.0, record: BinaryIO | None = None,
+                 tickers: Sequence[Callable[[float], object]] = ()) -> None:
+        if speedup <= 0:
+            raise ValueError("speedup must be > 0")
+        self.host, self.ap = host, autopilot
+        self.endpoints = list(endpoints)
+        self.tick_dt_s = tick_dt_s
+        self.lockstep = lockstep
+        self.speedup = speedup
+        self.lockstep_timeout_s = lockstep_timeout_s
+        self._record = TlogWriter(record) if record is not None else None
+        self._tickers = list(tickers)
+        self._codec = Codec(autopilot.sysid, autopilot.compid)
+        self.stats = ServeStats()
+        self.links: list[_Link] = []
+        self._sel: selectors.BaseSelector | None = None
+        self._stop = False
+        self._answered = False
+        self._tick_ms = 0
+        self.t_s = 0.0
+
+    # -- plumbing -----------------------------------------------------------------------
+
+    def open(self) -> Server:
+        self._sel = selectors.DefaultSelector()
+        for ep in self.endpoints:
+            link = open_link(ep)
+            self.links.append(link)
+            for s in link.sockets():
+                self._sel.register(s, selectors.EVENT_READ, link)
+            if isinstance(link, _TcpInLink):
+                link.on_new_socket = self._register_client(link)
+                link.on_closed_socket = self._sel.unregister
+            log.info("MAVLink endpoint %s (%s)", ep, self.ap.personality)
+        return self
+
+    def _register_client(self, link: _Link) -> Callable[[socket.socket], None]:
+        sel = self._sel
+        assert sel is not None
+
+        def register(s: socket.socket) -> None:
+            sel.register(s, selectors.EVENT_READ, link)
+        return register
+
+    def close(self) -> None:
+        for link in self.links:
+            link.close()
+        self.links.clear()
+        if self._sel is not None:
+            self._sel.close()
+            self._sel = None
+
+    def __enter__(self) -> Server:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def stop(self) -> None:
+        self._stop = True
+
+    def _send(self, msgs: Sequence[Any]) -> None:
+        for msg in msgs:
+            raw = self._codec.encode(msg)
+            for link in self.links:
+                link.send(raw)
+            if self._record is not None:
+                self._record.write(int(time.time() * 1e6), raw)
+            self.stats.tx += 1
+
+    def _poll(self, timeout: float) -> None:
+        assert self._sel is not None
+        for key, _ in self._sel.select(max(0.0, timeout)):
+            link: _Link = key.data
+            for fr in link.readable(key.fileobj):  # type: ignore[arg-type]
+                self.stats.rx += 1
+                if self._record is not None:
+                    self._record.write(int(time.time() * 1e6), fr.raw)
+                msg = fr.msg
+                if (msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+                        and msg.time_boot_ms >= self._tick_ms):
+                    self._answered = True
+                replies = self.ap.receive(msg, self.t_s, (fr.header.sysid, fr.header.compid))
+                self._send(replies)
+
+    def _observe(self) -> None:
+        tel, _ = self.host.telemetry()
+        tr = self.host.truth()
+        self.ap.observe(self.t_s, tel, TruthSample(tr.tether_force_on_quad_n,
+                                                   tr.tether_length_m, tr.rover_pose))
+
+    def _tick_out(self) -> None:
+        """Observe, run the autopilot, send the streams (stamped with the current time)."""
+        self._observe()
+        res, msgs = self.ap.tick(self.t_s)
+        self.host.setpoint = res.setpoint
+        self.host.set_motors(res.motors_on)
+        self._tick_ms = self.ap.time_boot_ms
+        self._answered = False
+        self._send(msgs)
+        for f in self._tickers:
+            f(self.t_s)
+
+    def _advance(self) -> None:
+        self.host.advance(self.tick_dt_s)
+        self.t_s = self.host.t_s
+        self.stats.ticks += 1
+
+    # -- the loop -----------------------------------------------------------------------
+
+    def run(self, duration_s: float | None = None) -> ExitStatus:
+        """Serve until ``duration_s`` of simulated time (None: until :meth:`stop` / SIGINT /
+        SIGTERM)."""
+        if self._sel is None:
+            self.open()
+        old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        for s in old:
+            signal.signal(s, lambda *_: self.stop())
+        wall0 = time.monotonic()
+        sim0 = self.t_s
+        status = ExitStatus.INTERRUPTED
+        period = self.tick_dt_s / self.speedup
+        next_wall = wall0
+        engaged = False
+        self._observe()
+        try:
+            while not self._stop:
+                if duration_s is not None and self.t_s - sim0 >= duration_s - 1e-9:
+                    status = ExitStatus.DURATION
+                    break
+                self._tick_out()
+                self._poll(0.0)
+                if self.lockstep and engaged:
+                    deadline = time.monotonic() + self.lockstep_timeout_s
+                    self.stats.lockstep_waits += 1
+                    while not self._answered and not self._stop:
+                        left = deadline - time.monotonic()
+                        if left <= 0:
+                            break
+                        self._poll(left)
+                    if not self._answered and not self._stop:
+                        self.stats.lockstep_timeouts += 1
+                        engaged = False
+                        log.warning("lockstep: no answer to tick t=%.3f s (time_boot_ms %d) "
+                                    "within %.2f s; carrying on with the last command, "
+                                    "freewheeling in real time until the client answers",
+                                    self.t_s, self._tick_ms, self.lockstep_timeout_s)
+                    next_wall = time.monotonic()
+                else:
+                    next_wall += period
+                    while not self._stop:
+                        left = next_wall - time.monotonic()
+                        if left <= 0 or (self.lockstep and self._answered):
+                            break
+                        self._poll(left)
+                    if self.lockstep and self._answered:
+                        if not engaged:
+                            log.info("lockstep: client answered tick t=%.3f s; lockstep "
+                                     "engaged", self.t_s)
+                        engaged = True
+                    lag = time.monotonic() - next_wall
+                    if lag > 5 * period:
+                        self.stats.overruns += 1
+                        next_wall = time.monotonic()
+                self._advance()
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            self.stats.wall_s += time.monotonic() - wall0
+            self.stats.sim_s += self.t_s - sim0
+        return status
+
+    def summary(self) -> str:
+        st = self.stats
+        rtf = st.sim_s / st.wall_s if st.wall_s > 0 else float("nan")
+        refused = {k: v for k, v in self.ap.stats.items() if k.startswith("refused")}
+        bad = sum(lk.bad_frames for lk in self.links)
+        return (f"{st.sim_s:.2f} s simulated in {st.wall_s:.2f} s wall (real-time factor "
+                f"{rtf:.2f}); {st.ticks} ticks, {st.overruns} overruns, rx {st.rx}, tx {st.tx}, "
+                f"bad frames {bad}, lockstep timeouts {st.lockstep_timeouts}, refusals "
+                f"{sum(refused.values())} {refused}")
+
+
+__all__ = ["Endpoint", "ExitStatus", "ServeStats", "Server", "open_link", "parse_endpoint"]
