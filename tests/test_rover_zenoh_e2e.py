@@ -1,10 +1,11 @@
 """The SITL rover over real Zenoh sockets, seen from a plain Zenoh session.
 
-The test side uses no skyleash code: only ``zenoh``, ``rosbags`` and ``struct``.  Keys, type
+The observing side uses no skyleash code: only ``zenoh``, ``rosbags`` and ``struct``.  Keys, type
 hashes and the rmw_zenoh attachment are built here from the published conventions
 (``../shared/reference/tether-ros-zenoh.md`` §3), so a mismatch between the rover and a real
 ROS 2 peer would show.  The rover is ``python -m sitl rover`` in a child process on a free
-loopback port, stopped by its PID.
+loopback port, stopped by its PID; the last test runs a RoverNode in process on a caller-owned
+session with a manual clock, as ``skyleash-sitl serve`` will.
 
 Oracles: the commanded speed and heading (ENU: forward at yaw ψ moves along (cos ψ, sin ψ));
 the plant's speed loop (V → V_c·(1 − e^(−2 t))); the cmd_vel timeout (0.5 s, ticks of 20 ms);
@@ -320,3 +321,59 @@ def test_record_writes_a_readable_rosbag2(tmp_path):
                 assert t_ns > last_t
                 last_t = t_ns
         assert last_t == round(duration_s * 1e9)
+
+
+@pytest.mark.timeout(30)
+def test_lockstep_node_on_a_shared_session_stops_exactly_on_the_deadline():
+    """The serve integration path, in process: a RoverNode on a session the caller owns,
+    ticked with a manual simulated clock (lockstep).  Over real sockets the wheel command goes
+    to zero exactly 0.5 s (simulated) after the tick that took in the last command, and
+    closing the node leaves the caller's session open."""
+    from companion import zenoh_config
+    from companion.core.params import WorldParams
+    from sitl.host import WorldHost
+    from sitl.rover_node import RoverNode
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    conf = zenoh_config.build_config(zenoh_config.ZenohOptions(listen=(endpoint,)), [])
+    host = WorldHost(WorldParams(), np.array([0.0, 0.0, 6.2]), np.zeros(3))
+    shared = zenoh.open(conf)
+    client = None
+    try:
+        node = RoverNode(host, shared).open()
+        client = plain_session(endpoint)
+        odom = Inbox(client, "odom", ODOM)
+        pub = client.declare_publisher("cmd_vel")
+        t, k = 0.0, 0
+        took_at = None
+        while took_at is None:
+            assert k < 500, "cmd_vel never arrived"
+            if k % 5 == 0:
+                pub.put(twist_cdr(0.4, 0.0))
+            time.sleep(0.004)   # let the sample cross the socket
+            node.tick(t)
+            if host.rover_cmd[0] == 0.4:
+                took_at = t
+            host.advance(TICK_S)
+            k += 1
+            t = k * TICK_S
+        # Silence from here on; tick as fast as we like (lockstep).
+        zero_at = None
+        for _ in range(40):
+            node.tick(t)
+            if zero_at is None and host.rover_cmd[0] == 0.0:
+                zero_at = t
+            host.advance(TICK_S)
+            k += 1
+            t = k * TICK_S
+        assert zero_at == pytest.approx(took_at + 0.5, abs=1e-9)
+        odom.wait(lambda m: m.twist.twist.linear.x > 0.0, 2.0)
+        node.close()
+        assert node.session is None
+        shared.put("still/open", b"x")   # the caller's session survives the node
+        assert node.accepted >= 1 and node.rejected == {}
+    finally:
+        if client is not None:
+            client.close()
+        shared.close()

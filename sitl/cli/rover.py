@@ -32,6 +32,8 @@ from sitl.rover_node import RoverNode, RoverNodeParams
 DEFAULT_LISTEN = "tcp/127.0.0.1:7448"
 """Loopback only; 7448 and not Zenoh's 7447 so a zenohd, rmw_zenohd or zenoh-bridge-ros2dds
 on the same machine keeps its usual port."""
+MAX_LAG_S = 0.1
+"""Behind the wall clock by more than this [s], the runner re-anchors instead of catching up."""
 CMD_VEL_TYPES = {"twist": ros2.TWIST, "twist_stamped": ros2.TWIST_STAMPED}
 log = logging.getLogger("skyleash.sitl.rover")
 
@@ -138,6 +140,10 @@ def run(args: argparse.Namespace) -> int:
                     time.sleep(wait)
                 elif wait < -dt / args.speedup:
                     late_ticks += 1
+                    if wait < -MAX_LAG_S:
+                        # A long stall: let simulated time slip instead of bursting ticks
+                        # (and odom) to catch up.
+                        wall0 -= wait
             log.warning("rover: stopped after %.2f simulated s, %d ticks (%d late); cmd_vel "
                         "accepted %d, rejected %s", k * dt, k, late_ticks, node.accepted,
                         node.rejected or "none")
