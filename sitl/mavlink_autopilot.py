@@ -385,6 +385,16 @@ class MavlinkAutopilot:
         self._last_text[key] = now
         return [self.statustext(severity, text)]
 
+    def _refuse_param(self, now: float, text: str) -> list[Any]:
+        """As :meth:`_refuse`, counted under ``refused:param``, rate-limited per text."""
+        self.stats["refused:param"] += 1
+        log.warning("t=%.2f refused (param): %s", now, text)
+        last = self._last_text.get(text)
+        if last is not None and now - last < 1.0:
+            return []
+        self._last_text[text] = now
+        return [self.statustext(4, text)]
+
     def _on_heartbeat(self, msg: Any, now: float, src: tuple[int, int]) -> list[Any]:
         return []
 
@@ -664,11 +674,11 @@ class MavlinkAutopilot:
         names = list(self.specs)
         if msg.param_index >= 0:
             if msg.param_index >= len(names):
-                return self._refuse(now, "param", f"no parameter #{msg.param_index}")
+                return self._refuse_param(now, f"no parameter #{msg.param_index}")
             return [self.param_value(names[msg.param_index])]
         name = _param_name(msg.param_id)
         if name not in self.specs:
-            return self._refuse(now, "param", f"unknown parameter {name}")
+            return self._refuse_param(now, f"unknown parameter {name}")
         return [self.param_value(name)]
 
     def _on_param_set(self, msg: Any, now: float, src: tuple[int, int]) -> list[Any]:
@@ -677,7 +687,7 @@ class MavlinkAutopilot:
         name = _param_name(msg.param_id)
         spec = self.specs.get(name)
         if spec is None:
-            return self._refuse(now, "param", f"unknown parameter {name}")
+            return self._refuse_param(now, f"unknown parameter {name}")
         raw = float(msg.param_value)
         if spec.is_int and self.personality == "px4" and msg.param_type in (
                 mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32,
@@ -687,10 +697,10 @@ class MavlinkAutopilot:
         else:
             value = raw
         if spec.read_only:
-            return [*self._refuse(now, "param", f"{name} is read-only"), self.param_value(name)]
+            return [*self._refuse_param(now, f"{name} is read-only"), self.param_value(name)]
         if not math.isfinite(value) or not spec.lo <= value <= spec.hi:
             why = f"{name}: {value} outside [{spec.lo:g}, {spec.hi:g}]"
-            return [*self._refuse(now, "param", why), self.param_value(name)]
+            return [*self._refuse_param(now, why), self.param_value(name)]
         self.params[name] = float(round(value)) if spec.is_int else value
         log.info("t=%.2f param %s = %g", now, name, self.params[name])
         return [self.param_value(name)]
