@@ -17,13 +17,14 @@ is an argument wherever randomness enters (wind gusts here, sensor noise in :mod
 from __future__ import annotations
 
 import dataclasses
+import weakref
 
 import numpy as np
 
 from companion.core import model as m
 from companion.core.model import F64
 from companion.core.params import WorldParams, col, vec
-from sitl import autopilot, quad, rover, tether
+from sitl import autopilot, fastworld, quad, rover, tether
 
 QUAD = slice(0, quad.N_QUAD)
 INTEG = slice(quad.N_QUAD, quad.N_QUAD + autopilot.N_INTEGRATOR)
@@ -117,12 +118,33 @@ def rhs(x: F64, u: Inputs, wm: WorldModel) -> F64:
 
 
 def step(x: F64, u: Inputs, dt: float, wm: WorldModel) -> F64:
-    """One classical RK4 step of length ``dt`` [s] with the inputs held."""
+    """One classical RK4 step of length ``dt`` [s] with the inputs held: the readable numpy
+    reference; :func:`advance` computes the same with the compiled kernel."""
     k1 = rhs(x, u, wm)
     k2 = rhs(x + 0.5 * dt * k1, u, wm)
     k3 = rhs(x + 0.5 * dt * k2, u, wm)
     k4 = rhs(x + dt * k3, u, wm)
     return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def advance(wm: WorldModel, x: F64, u: Inputs, n_steps: int, dt: float) -> F64:
+    """``n_steps`` RK4 steps of length ``dt`` [s] with ``u`` held: ``n_steps`` calls of
+    :func:`step` up to round-off, computed by the compiled kernel of :mod:`sitl.fastworld`
+    (compiled on the first call). Returns the new state; ``x`` is not modified."""
+    return fastworld.advance(_packed(wm), x, u, n_steps, dt)
+
+
+_PACKED: dict[int, fastworld.FastWorld] = {}
+"""fastworld.pack(wm) per live WorldModel (keyed by id, dropped when the model is collected)."""
+
+
+def _packed(wm: WorldModel) -> fastworld.FastWorld:
+    fw = _PACKED.get(id(wm))
+    if fw is None:
+        fw = fastworld.pack(wm)
+        _PACKED[id(wm)] = fw
+        weakref.finalize(wm, _PACKED.pop, id(wm), None)
+    return fw
 
 
 def wind_gust_update(gust_m_s: F64, dt: float, wm: WorldModel, normals: F64) -> F64:
@@ -162,7 +184,8 @@ def simulate(wm: WorldModel, x0: F64, u: Inputs, duration_s: float,
              record_every: int = 1, rng: np.random.Generator | None = None) -> tuple[F64, F64]:
     """Integrate from ``x0`` for ``duration_s`` with constant setpoint and rover command (wind
     from ``rng`` when WindParams is on). Returns (t ``(n,)`` [s], states ``(n, batch, 23)``)
-    recorded every ``record_every`` steps, the initial state included."""
+    recorded every ``record_every`` steps, the initial state included. Runs on :func:`advance`
+    (the compiled kernel), equal to a loop of :func:`step` up to round-off."""
     dt = wm.params.physics_dt_s
     n_steps = round(duration_s / dt)
     x = np.array(x0, dtype=float)
@@ -170,13 +193,17 @@ def simulate(wm: WorldModel, x0: F64, u: Inputs, duration_s: float,
     gust = np.zeros((x.shape[0], 2))
     if wm.params.wind.enabled and rng is None:
         raise ValueError("wind is on: pass a seeded numpy.random.Generator as rng")
-    for k in range(1, n_steps + 1):
-        uk = u
-        if wm.params.wind.enabled:
+    k = 0
+    while k < n_steps:
+        if wm.params.wind.enabled:   # the gust changes every step
             assert rng is not None
             gust = wind_step(gust, dt, wm, rng)
-            uk = dataclasses.replace(u, wind_m_s=wind_vector(gust, wm))
-        x = step(x, uk, dt, wm)
+            x = advance(wm, x, dataclasses.replace(u, wind_m_s=wind_vector(gust, wm)), 1, dt)
+            k += 1
+        else:                        # up to the next recorded step in one call
+            n = min(record_every - k % record_every, n_steps - k)
+            x = advance(wm, x, u, n, dt)
+            k += n
         if k % record_every == 0:
             ts.append(k * dt)
             xs.append(x.copy())
