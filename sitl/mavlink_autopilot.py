@@ -811,7 +811,8 @@ class MavlinkAutopilot:
 
     def _sys_status(self, s: Snapshot) -> list[Any]:
         health = SENSORS | (PREARM_CHECK if self.modes.armable(s.t_s) else 0)
-        return [self._mav.sys_status_encode(SENSORS, SENSORS, health, 250, 16200, 500, 95, 0,
+        present = SENSORS | PREARM_CHECK
+        return [self._mav.sys_status_encode(present, present, health, 250, 16200, 500, 95, 0,
                                             0, 0, 0, 0, 0)]
 
     def _extended_sys_state(self, s: Snapshot) -> list[Any]:

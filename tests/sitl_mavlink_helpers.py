@@ -1,0 +1,133 @@
+"""Helpers of the MAVLink SITL e2e tests: free ports, the serve process, a pymavlink-codec
+client (sans mavutil: our Codec over a plain UDP or TCP socket, polled with a deadline)."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from protocols.mavlink.codec import Codec
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextlib.contextmanager
+def serve(args: Sequence[str], log_path: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """``python -m sitl serve ARGS`` with its log in ``log_path``; stopped by PID."""
+    log = open(log_path, "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "sitl", "serve", *args], cwd=ROOT,
+                            stdout=log, stderr=subprocess.STDOUT)
+    try:
+        yield proc
+    finally:
+        stop(proc)
+        log.close()
+
+
+def stop(proc: subprocess.Popen[Any], timeout: float = 5.0) -> None:
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout)
+
+
+class Client:
+    """A GCS-like MAVLink peer (sysid 255, compid 190) on UDP (listening, as MAVSDK's
+    ``udpin``) or TCP (connecting to a ``tcpin`` endpoint)."""
+
+    def __init__(self, *, udp_port: int | None = None, tcp_port: int | None = None,
+                 sysid: int = 255, compid: int = 190) -> None:
+        self.codec = Codec(sysid, compid)
+        self.mav = self.codec.mav
+        self.peer: tuple[str, int] | None = None
+        if udp_port is not None:
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.sock.bind(("127.0.0.1", udp_port))
+            self.tcp = False
+        else:
+            assert tcp_port is not None
+            deadline = time.monotonic() + 10
+            while True:
+                try:
+                    self.sock = socket.create_connection(("127.0.0.1", tcp_port), timeout=1)
+                    break
+                except OSError:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.1)
+            self.tcp = True
+        self.sock.settimeout(0.05)
+        self.latest: dict[str, Any] = {}
+        self.log: list[tuple[float, Any]] = []
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def send(self, msg: Any) -> None:
+        raw = self.codec.encode(msg)
+        if self.tcp:
+            self.sock.sendall(raw)
+        elif self.peer is not None:
+            self.sock.sendto(raw, self.peer)
+
+    def poll(self, duration: float = 0.0) -> list[Any]:
+        end = time.monotonic() + duration
+        out: list[Any] = []
+        while True:
+            try:
+                if self.tcp:
+                    data = self.sock.recv(65536)
+                else:
+                    data, self.peer = self.sock.recvfrom(65536)
+            except TimeoutError:
+                data = b""
+            for m in self.codec.receive_bytes(data):
+                self.latest[m.get_type()] = m
+                self.log.append((time.monotonic(), m))
+                out.append(m)
+            if not self.tcp:
+                self.codec.reset()
+            if time.monotonic() >= end:
+                return out
+
+    def wait_for(self, pred: Any, timeout: float, what: str = "") -> Any:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for m in self.poll(0.05):
+                if pred(m):
+                    return m
+        raise AssertionError(f"timed out waiting for {what}")
+
+    def heartbeat(self) -> None:
+        self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
+                                            0, 0, 0))
+
+    def command(self, cmd: int, *params: float, timeout: float = 2.0) -> Any:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send(self.mav.command_long_encode(1, 1, cmd, 0, *p))
+        return self.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd,
+                             timeout, f"ACK of {cmd}")
+
+
+def dist(a: Sequence[float], b: Sequence[float]) -> float:
+    return math.sqrt(sum((x - y) ** 2 for x, y in zip(a, b, strict=True)))
