@@ -155,13 +155,19 @@ def metrics_document(sc: scenario.Scenario, overrides: Mapping[str, Any],
 
 
 def run_experiment(name_or_path: str, out_dir: Path, *, seed: int | None = None,
-                   overrides: Mapping[str, Any] | None = None,
-                   figures: bool = True) -> dict[str, Any]:
-    """Run a scenario's variants, write ``metrics.json``, figures and ``report.md`` in
-    ``out_dir``; return the metrics document."""
+                   overrides: Mapping[str, Any] | None = None, figures: bool = True,
+                   variants: Sequence[str] | None = None) -> dict[str, Any]:
+    """Run a scenario's variants (or ``variants``), write ``metrics.json``, figures and
+    ``report.md`` in ``out_dir``; return the metrics document."""
     sc = scenario.load(name_or_path)
     if seed is not None:
         sc = dataclasses.replace(sc, seed=seed)
+    if variants:
+        unknown = set(variants) - set(cc.VARIANTS)
+        if unknown:
+            raise scenario.ScenarioError(f"unknown variant(s) {sorted(unknown)}; "
+                                         f"choose from {', '.join(cc.VARIANTS)}")
+        sc = dataclasses.replace(sc, variants=tuple(variants))
     overrides = dict(overrides or {})
     results = run_variants(sc, overrides)
     doc = metrics_document(sc, overrides, results)

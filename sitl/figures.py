@@ -155,9 +155,10 @@ def sweep_heatmaps(rows: list[dict], out_dir: Path) -> list[Path]:
         if key == "rms_m":
             i, j = np.unravel_index(np.nanargmin(grid), grid.shape)
             ax.plot(c_vs[j], m_vs[i], "r*", ms=12, label=f"min RMS {grid[i, j]:.3f} m")
-            mask, _ = sweep.feasible_region(grid)
-            ax.contour(c_vs, m_vs, mask.astype(float), levels=[0.5], colors="w",
+            _, region = sweep.feasible_region(grid)
+            ax.contour(c_vs, m_vs, region.astype(float), levels=[0.5], colors="w",
                        linewidths=1.2)
+            ax.plot([], [], "w-", label="RMS ≤ 1.25 × min (connected)")
             ax.legend(loc="upper right", fontsize=8)
         ax.set_xlabel("c_v [N·s/m]")
         ax.set_ylabel("m_v [kg]")

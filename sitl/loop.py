@@ -236,12 +236,14 @@ def run(sc: scenario.Scenario, wp: WorldParams, cp: cc.CoreParams, *, batch: int
             break
         u = world.Inputs(setpoint=out.quad_setpoint, rover_cmd=rover_cmd,
                          wind_m_s=np.zeros((batch, 3)))
-        wdraw = wn.next() if wn is not None else None
-        for j in range(n_sub):
-            if wdraw is not None:
+        if wn is None:
+            x = world.advance(wm, x, u, n_sub, dt_p)
+        else:
+            wdraw = wn.next()
+            for j in range(n_sub):
                 gust = world.wind_gust_update(gust, dt_p, wm, wdraw[:, 2 * j:2 * j + 2])
                 u = dataclasses.replace(u, wind_m_s=world.wind_vector(gust, wm))
-            x = world.step(x, u, dt_p, wm)
+                x = world.advance(wm, x, u, 1, dt_p)
         prev_sp = out.quad_setpoint
     return LoopResult(t_s=np.arange(n_ticks + 1) * dt_c, variant=cp.variant,
                       **{k: np.stack(v) if v else np.empty(0) for k, v in rec.items()})

@@ -15,8 +15,11 @@ WHY = {
     "rise_time_s": ("Our rover's speed loop (gain 2) and the 6 m vertical tether, whose "
                     "horizontal stiffness is only the tension over the length, set how fast "
                     "the follower picks up the leader's motion; the paper's signal is unstated."),
-    "overshoot_pct": ("Overshoot comes from the admittance mass against the tether's "
-                      "horizontal stiffness; it depends on the pretension we chose (5.1 N)."),
+    "overshoot_pct": ("Our follower quad's velocity overshoots more: the emulated autopilot's "
+                      "LQR-I with the paper's Q = I overshoots 35 % on a position step, and "
+                      "the leader estimate, built from the quad's own position and the "
+                      "lagging ESO force, first dips then overshoots while the ESO catches up "
+                      "(transient.png)."),
 }
 
 

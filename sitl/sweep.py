@@ -173,9 +173,9 @@ def grid_means(rows: Sequence[Mapping[str, Any]], key: str) -> tuple[list[float]
     return m_vs, c_vs, acc / np.maximum(cnt, 1)
 
 
-def feasible_region(rms: np.ndarray, factor: float = 1.25) -> tuple[np.ndarray, bool]:
-    """Cells whose mean RMS is within ``factor`` × the best, and whether they form one
-    4-connected region."""
+def feasible_region(rms: np.ndarray, factor: float = 1.25) -> tuple[np.ndarray, np.ndarray]:
+    """(cells whose mean RMS is within ``factor`` × the best, the 4-connected component of
+    those cells that holds the best one)."""
     mask = rms <= factor * np.nanmin(rms)
     start = np.unravel_index(np.nanargmin(rms), rms.shape)
     seen = np.zeros_like(mask)
@@ -189,19 +189,25 @@ def feasible_region(rms: np.ndarray, factor: float = 1.25) -> tuple[np.ndarray, 
             a, b = i + di, j + dj
             if 0 <= a < mask.shape[0] and 0 <= b < mask.shape[1]:
                 stack_.append((a, b))
-    return mask, bool(np.array_equal(seen, mask))
+    return mask, seen
 
 
 def summary(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     m_vs, c_vs, rms = grid_means(rows, "rms_m")
     _, _, sync = grid_means(rows, "sync_index")
     i, j = np.unravel_index(np.nanargmin(rms), rms.shape)
-    mask, connected = feasible_region(rms)
+    mask, component = feasible_region(rms)
     return {"runs": len(rows), "best": {"m_v_kg": m_vs[i], "c_v_n_s_m": c_vs[j],
                                         "rms_m": float(rms[i, j]),
                                         "sync_index": float(sync[i, j])},
-            "feasible_region": {"rule": "mean RMS ≤ 1.25 × best", "cells": int(mask.sum()),
-                                "of": int(mask.size), "connected": connected},
+            "feasible_region": {
+                "rule": "mean RMS ≤ 1.25 × best; the 4-connected region around the best cell",
+                "cells": int(mask.sum()), "of": int(mask.size),
+                "connected_cells": int(component.sum()),
+                "connected_fraction": float(component.sum() / max(mask.sum(), 1)),
+                "m_v_range_kg": [m_vs[int(i)] for i in (np.flatnonzero(component.any(1))[[0, -1]])],
+                "c_v_range_n_s_m": [c_vs[int(j)] for j in
+                                    (np.flatnonzero(component.any(0))[[0, -1]])]},
             "rms_range_m": [float(np.nanmin(rms)), float(np.nanmax(rms))],
             "sync_range": [float(np.nanmin(sync)), float(np.nanmax(sync))]}
 

@@ -195,6 +195,15 @@ def test_admittance_step_equals_analytic_second_order(m_v, b_v, k_v):
     assert np.abs(rs[:, 1] + expected).max() < 1e-6
 
 
+def test_admittance_discretisation_equals_python_control_c2d():
+    p = AdmittanceParams(mass_kg=5.0, damping_n_s_m=15.0, stiffness_n_m=0.002)
+    phi, gamma = admittance.discretise(p, DT)
+    a, b = admittance.continuous(p)
+    ref = control.c2d(control.ss(a, b, np.eye(3), 0), DT, method="zoh")
+    np.testing.assert_allclose(phi, ref.A, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(gamma, ref.B, rtol=0, atol=1e-12)
+
+
 def test_admittance_speed_tends_to_force_over_damping():
     p = AdmittanceParams(mass_kg=5.0, damping_n_s_m=15.0, stiffness_n_m=1e-9)
     d = admittance.design(p, DT)

@@ -63,7 +63,5 @@ def test_dask_cluster_gives_the_same_table(small):
 
 def test_feasible_region_connectivity():
     rms = np.array([[1.0, 1.1, 3.0], [3.0, 1.2, 3.0], [3.0, 3.0, 1.05]])
-    mask, connected = sweep.feasible_region(rms)
-    assert mask.sum() == 4 and not connected
-    rms[2, 2] = 3.0
-    assert sweep.feasible_region(rms)[1]
+    mask, region = sweep.feasible_region(rms)
+    assert mask.sum() == 4 and region.sum() == 3 and not region[2, 2]

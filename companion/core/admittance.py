@@ -12,7 +12,7 @@ started).
 
 State per axis: [R, Ṙ, X_D] [m, m/s, m]; inputs held over a control period: [F̂, Ẋ_D]
 [N, m/s]. A = [[0, 1, 0], [−k/m, −b/m, k/m], [0, 0, 0]], B = [[0, 0], [1/m, b/m], [0, 1]],
-discretised by zero-order hold (``control.c2d``), so the discrete response equals the
+discretised by zero-order hold (matrix exponential), so the discrete response equals the
 continuous one at the sample instants for held inputs.
 """
 
@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import dataclasses
 
-import control
 import numpy as np
+import scipy.linalg
 
 from companion.core.model import F64
 from companion.core.params import AdmittanceParams, unstack
@@ -47,15 +47,30 @@ def continuous(p: AdmittanceParams) -> tuple[F64, F64]:
     return a, b
 
 
+def discretise(p: AdmittanceParams, dt_s: float) -> tuple[F64, F64]:
+    """(Φ, Γ) of the exact ZOH discretisation for a scalar set: expm([[A, B], [0, 0]]·T)
+    (equal to ``control.c2d(..., 'zoh')``, tests/test_core.py)."""
+    a, b = continuous(p)
+    m = np.zeros((5, 5))
+    m[:3, :3] = a * dt_s
+    m[:3, 3:] = b * dt_s
+    e = scipy.linalg.expm(m)
+    return e[:3, :3], e[:3, 3:]
+
+
 def design(p: AdmittanceParams, dt_s: float) -> AdmittanceDesign:
-    """Exact ZOH discretisation at the control period ``dt_s`` [s] for each set in ``p``."""
+    """Exact ZOH discretisation at the control period ``dt_s`` [s] for each set in ``p``
+    (each distinct set computed once: a sweep's repeats share it)."""
     n = max(np.asarray(getattr(p, f.name)).size for f in dataclasses.fields(p))
+    cache: dict[tuple[float, float, float], tuple[F64, F64]] = {}
     phis, gammas = [], []
     for i in range(n):
-        a, b = continuous(unstack(p, i))
-        sysd = control.c2d(control.ss(a, b, np.eye(3), 0), dt_s, method="zoh")
-        phis.append(np.asarray(sysd.A))
-        gammas.append(np.asarray(sysd.B))
+        pi = unstack(p, i)
+        key = (float(pi.mass_kg), float(pi.damping_n_s_m), float(pi.stiffness_n_m))
+        if key not in cache:
+            cache[key] = discretise(pi, dt_s)
+        phis.append(cache[key][0])
+        gammas.append(cache[key][1])
     return AdmittanceDesign(phi=np.stack(phis), gamma=np.stack(gammas), dt_s=dt_s)
 
 

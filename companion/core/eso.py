@@ -183,7 +183,10 @@ def initial_estimate(y: F64) -> F64:
 
 
 def _rowwise(mat: F64, v: F64) -> F64:
-    out: F64 = (mat * v[:, None, :]).sum(axis=2)   # same bits alone or in a batch
+    """Row-wise ``mat @ v``. einsum's own loops (no BLAS) give a row the same bits alone or in
+    a batch (tests/test_sweep.py checks batch ≡ single runs)."""
+    out: F64 = (np.einsum("ij,bj->bi", mat[0], v) if mat.shape[0] == 1
+                else np.einsum("bij,bj->bi", mat, v))
     return out
 
 

@@ -19,6 +19,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="parameter override, e.g. admittance.mass_kg=5 (repeatable)")
+    p.add_argument("--variant", action="append", default=None, metavar="NAME",
+                   help="run this variant instead of the scenario's list (repeatable): "
+                   "with_velocity_estimation, without_velocity_estimation, method_28")
     p.add_argument("--no-figures", action="store_true", help="metrics and report only")
     p.set_defaults(func=run)
 
@@ -30,7 +33,8 @@ def run(args: argparse.Namespace) -> int:
         overrides = scenario.parse_overrides(args.param)
         out = args.out or Path("out") / sc.name
         doc = experiments.run_experiment(args.scenario, out, seed=args.seed,
-                                         overrides=overrides, figures=not args.no_figures)
+                                         overrides=overrides, figures=not args.no_figures,
+                                         variants=args.variant)
     except (scenario.ScenarioError, ParameterError) as e:
         print(f"skyleash-sitl experiment: {e}", file=sys.stderr)
         return 2

@@ -46,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
     b = doc["best"]
     print(f"{doc['runs']} runs in {doc['wall_time_s']:.1f} s; min RMS {b['rms_m']:.3f} m at "
           f"m_v = {b['m_v_kg']:g} kg, c_v = {b['c_v_n_s_m']:g} N·s/m (sync R "
-          f"{b['sync_index']:.3f}); feasible region {doc['feasible_region']['cells']} cells, "
-          f"connected: {doc['feasible_region']['connected']}")
+          f"{b['sync_index']:.3f}); low-RMS region (≤ 1.25 × best): "
+          f"{doc['feasible_region']['connected_cells']} connected cells of "
+          f"{doc['feasible_region']['cells']}")
     print(f"wrote {args.out}/sweep.csv, sweep.json and heat maps")
     return 0
