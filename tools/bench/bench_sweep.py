@@ -46,6 +46,20 @@ def scalar_cost_us(n_runs: int = 3, n_steps: int = 1000) -> float:
     return (time.perf_counter() - t0) / (n_runs * n_steps) * 1e6
 
 
+def batch_physics_cost_us(batch: int = 662, n_steps: int = 500) -> float:
+    """µs per run-step of the numba world alone, the same case as :func:`scalar_cost_us`."""
+    wm = world.build(WorldParams())
+    x = world.initial_state(wm, batch, np.array([[0.0, 0.0, 6.2]]))
+    u = world.hold_inputs(x, wm)
+    u.setpoint[:, :6] = [0.5, 0.3, 6.3, 0.1, 0.0, 0.0]
+    u = world.Inputs(setpoint=u.setpoint, rover_cmd=np.tile([0.3, 0.1], (batch, 1)),
+                     wind_m_s=u.wind_m_s)
+    world.advance(wm, x, u, 1, wm.params.physics_dt_s)   # compile / load outside the timing
+    t0 = time.perf_counter()
+    world.advance(wm, x, u, n_steps, wm.params.physics_dt_s)
+    return (time.perf_counter() - t0) / (batch * n_steps) * 1e6
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -58,7 +72,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     scalar_us = scalar_cost_us()
-    print(f"scalar pure-Python world: {scalar_us:.1f} µs per run-step", flush=True)
+    physics_us = batch_physics_cost_us()
+    print(f"scalar pure-Python world: {scalar_us:.1f} µs per run-step; batched numba world "
+          f"alone: {physics_us:.3f} µs per run-step ({scalar_us / physics_us:.0f}×)", flush=True)
     runs = sweep.grid_runs(args.grid, args.repeats, seed=0)
     sc = scenario.load("obstacle-course")
     duration = args.duration or sc.duration_s
@@ -85,7 +101,10 @@ def main(argv: list[str] | None = None) -> int:
            "machine": platform.machine(), "cpus": os.cpu_count(), "runs": len(runs),
            "steps_per_run": steps, "workers": args.workers, "wall_time_s": wall,
            "batch_us_per_run_step": batch_us, "scalar_reference_us_per_run_step": scalar_us,
-           "speedup_vs_scalar": scalar_us / batch_us, "spot_checks": len(picks),
+           "speedup_vs_scalar": scalar_us / batch_us,
+           "batch_physics_us_per_run_step": physics_us,
+           "physics_speedup_vs_scalar": scalar_us / physics_us,
+           "load_average_1min": os.getloadavg()[0], "spot_checks": len(picks),
            "spot_check_max_abs_diff": worst, "single_run_wall_s": single_wall,
            "summary": sweep.summary(rows)}
     args.out.parent.mkdir(parents=True, exist_ok=True)
