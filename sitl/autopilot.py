@@ -86,12 +86,29 @@ def reference_state(setpoint: F64) -> F64:
     return xr
 
 
+def heading_frame(xbar: F64, yaw_rad: F64) -> F64:
+    """x̄ with its horizontal position, velocity and integral errors turned into the heading
+    frame (rotated by −Ψ), ``(batch, 15)``.
+
+    The gains are designed at Ψ = 0, where ẍ ≈ gΘ and ÿ ≈ −gΦ; at another heading the same
+    relations hold in the frame turned by Ψ, so the errors are expressed there — what every
+    multicopter position controller does. At Ψ = 0 this is the identity, bit for bit.
+    """
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    out = xbar.copy()
+    for ix, iy in ((m.X, m.Y), (m.X_D, m.Y_D), (12, 13)):
+        ex, ey = xbar[:, ix], xbar[:, iy]
+        out[:, ix] = c * ex + s * ey
+        out[:, iy] = -s * ex + c * ey
+    return out
+
+
 def wrench_command(x12: F64, integ: F64, setpoint: F64, gains: LqrDesign, p: QuadParams) -> F64:
     """u_m = [U1 U2 U3 U4] ``(batch, 4)`` [N, N·m] from the rigid-body state ``(batch, 12)``,
     the integral state ξ ``(batch, 3)`` [m·s] and the setpoint ``(batch, 7)`` (eq. 21)."""
     err = x12 - reference_state(setpoint)
     err[:, m.PSI] = np.angle(np.exp(1j * err[:, m.PSI]))   # yaw error wrapped to (−π, π]
-    xbar = np.concatenate([err, integ], axis=1)
+    xbar = heading_frame(np.concatenate([err, integ], axis=1), x12[:, m.PSI])
     u = -apply_rowwise(gains.k, xbar)
     u[:, 0] += vec(p.hover_thrust_n)
     return u

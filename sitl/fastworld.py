@@ -249,14 +249,19 @@ def _advance_kernel(x0: F64, sp: F64, rcmd: F64, wind: F64, fextra: F64, par: F6
                 xbar[3] = th_d
                 xbar[4] = math.atan2(math.sin(e_psi), math.cos(e_psi))
                 xbar[5] = psi_d
-                xbar[6] = px - sp[i, 0]
-                xbar[7] = vx - sp[i, 3]
-                xbar[8] = py - sp[i, 1]
-                xbar[9] = vy - sp[i, 4]
+                # horizontal errors and integrals in the heading frame (autopilot.heading_frame)
+                cpsi, spsi = math.cos(psi), math.sin(psi)
+                ex, ey = px - sp[i, 0], py - sp[i, 1]
+                evx, evy = vx - sp[i, 3], vy - sp[i, 4]
+                gx, gy = xs[16], xs[17]
+                xbar[6] = cpsi * ex + spsi * ey
+                xbar[7] = cpsi * evx + spsi * evy
+                xbar[8] = -spsi * ex + cpsi * ey
+                xbar[9] = -spsi * evx + cpsi * evy
                 xbar[10] = pz - sp[i, 2]
                 xbar[11] = vz - sp[i, 5]
-                xbar[12] = xs[16]
-                xbar[13] = xs[17]
+                xbar[12] = cpsi * gx + spsi * gy
+                xbar[13] = -spsi * gx + cpsi * gy
                 xbar[14] = xs[18]
                 for r in range(4):
                     for j in range(15):

@@ -100,10 +100,9 @@ _SIM_PARAMS = {
                                "altitude above home [m]"),
     "SIM_ENV_VEL": ParamSpec(15.0, False, 0.5, 100.0, "SITL envelope: max setpoint speed "
                              "per axis [m/s]"),
-    "SIM_YAW_CTRL": ParamSpec(0, True, 0, 1, "1: track yaw / yaw-rate setpoints; 0 (default): "
-                              "hold the start heading, because the world's LQR is linearised "
-                              "at yaw 0 and does not rotate position errors into the heading "
-                              "frame (a 90° yaw step destabilises it)"),
+    "SIM_YAW_CTRL": ParamSpec(1, True, 0, 1, "1 (default): track yaw / yaw-rate setpoints "
+                              "(the LQR works in the heading frame); 0: hold the start "
+                              "heading"),
     "SIM_ENV_ACC": ParamSpec(30.0, False, 1.0, 200.0, "SITL envelope: max setpoint "
                              "acceleration per axis [m/s²]"),
 }

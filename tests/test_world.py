@@ -165,6 +165,19 @@ def test_lqr_i_tracks_1m_steps_without_steady_state_error(axis):
           f"overshoot {overshoot:.1f} %")
 
 
+def test_lqr_i_flies_at_any_heading():
+    """A 90° yaw step with a 1 m x step: the heading-frame errors keep the loop the same at
+    any heading, so it settles at both, with no steady-state error."""
+    wm, x0, u = _hover_world()
+    sp = u.setpoint.copy()
+    sp[0, autopilot.SP_YAW] = np.pi / 2
+    sp[0, 0] += 1.0
+    t, xs = world.simulate(wm, x0, dataclasses.replace(u, setpoint=sp), 40.0, record_every=25)
+    final = xs[-1, 0]
+    assert abs(final[m.PSI] - np.pi / 2) < 1e-4
+    assert np.abs(final[m.POS] - (x0[0, m.POS] + [1.0, 0.0, 0.0])).max() < 1e-3
+
+
 def test_tether_law():
     p = TetherParams()
     assert abs(float(p.stiffness_n_m) - 25.4) < 0.05          # §3.1: k_c = E A / l_c

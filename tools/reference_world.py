@@ -57,6 +57,10 @@ class ScalarWorld:
         err = [phi, dphi, th, dth, psi - sp[6], dpsi, px - sp[0], vx - sp[3], py - sp[1],
                vy - sp[4], pz - sp[2], vz - sp[5]]
         err[4] = math.atan2(math.sin(err[4]), math.cos(err[4]))
+        c, s = math.cos(psi), math.sin(psi)   # heading frame (autopilot.heading_frame)
+        err[6], err[8] = c * err[6] + s * err[8], -s * err[6] + c * err[8]
+        err[7], err[9] = c * err[7] + s * err[9], -s * err[7] + c * err[9]
+        xi = [c * xi[0] + s * xi[1], -s * xi[0] + c * xi[1], xi[2]]
         xbar = err + list(xi)
         u = [-sum(kij * xj for kij, xj in zip(row, xbar, strict=True)) for row in self.k]
         u[0] += self.m * self.g
