@@ -172,7 +172,7 @@ def test_lqr_i_flies_at_any_heading():
     sp = u.setpoint.copy()
     sp[0, autopilot.SP_YAW] = np.pi / 2
     sp[0, 0] += 1.0
-    t, xs = world.simulate(wm, x0, dataclasses.replace(u, setpoint=sp), 40.0, record_every=25)
+    _, xs = world.simulate(wm, x0, dataclasses.replace(u, setpoint=sp), 40.0, record_every=25)
     final = xs[-1, 0]
     assert abs(final[m.PSI] - np.pi / 2) < 1e-4
     assert np.abs(final[m.POS] - (x0[0, m.POS] + [1.0, 0.0, 0.0])).max() < 1e-3
