@@ -1,0 +1,222 @@
+"""Newest-value telemetry of one autopilot, and its conversion to the core's inputs (pure).
+
+:class:`TelemetryCache` takes decoded MAVLink messages and the receive time ``now`` [s] (any
+monotonic clock; the caller's) and keeps the newest of each kind with the time it arrived. It
+never blocks and holds no socket: the MAVLink adapter (:mod:`companion.mavlink_link`) feeds it.
+
+What it reads — only what a real PX4 or ArduPilot streams (mavlink-facts §2.6, §3.5):
+
+- HEARTBEAT from the autopilot (``detect_autopilot``: autopilot 12 / 3 and a vehicle type;
+  from the target system and component 1): autopilot, mode name, armed, system_status;
+- ATTITUDE (roll/pitch/yaw of FRD in NED, body rates FRD) — also the lockstep tick clock
+  (``time_boot_ms``; the SITL sends it every tick);
+- LOCAL_POSITION_NED (position and velocity, NED, origin at the autopilot's local origin);
+- ATTITUDE_TARGET ``thrust`` (normalised collective thrust, what the ESO takes), or when the
+  autopilot does not stream it, HIGHRES_IMU's specific force as a fallback (see
+  :func:`thrust_from_imu`: it biases the force estimate, and is flagged);
+- SYS_STATUS, EXTENDED_SYS_STATE (landed state), GLOBAL_POSITION_INT (home's AMSL altitude,
+  for PX4's NAV_TAKEOFF, whose param7 is AMSL), STATUSTEXT (kept for the log).
+
+:func:`quad_telemetry` is the NED→ENU / FRD→FLU boundary for the quad: the only place where
+MAVLink frames become the core's (:class:`companion.core.telemetry.QuadTelemetry`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from typing import Any
+
+import numpy as np
+
+from companion.core.telemetry import QuadTelemetry
+from protocols import attitude, frames
+from protocols.mavlink import modes
+
+LANDED_STATE_ON_GROUND = 1
+LANDED_STATE_IN_AIR = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class Heartbeat:
+    autopilot: modes.AutopilotName
+    custom_mode: int
+    base_mode: int
+    mode: str | None
+    """Decoded mode name (``"OFFBOARD"``, ``"AUTO.LOITER"``, ``"GUIDED"``), None if unknown."""
+    armed: bool
+    system_status: int
+    t_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Attitude:
+    time_boot_ms: int
+    rpy_ned_frd_rad: tuple[float, float, float]
+    rates_frd_rad_s: tuple[float, float, float]
+    t_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class LocalPosition:
+    time_boot_ms: int
+    pos_ned_m: tuple[float, float, float]
+    vel_ned_m_s: tuple[float, float, float]
+    t_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Scalar:
+    value: float
+    t_s: float
+
+
+def _finite(*v: float) -> bool:
+    return all(math.isfinite(x) for x in v)
+
+
+class TelemetryCache:
+    """Newest value of each message of interest (module docstring)."""
+
+    def __init__(self, *, target_system: int = 1, autopilot: str = "auto") -> None:
+        if autopilot not in ("auto", "px4", "ardupilot"):
+            raise ValueError(f"autopilot must be auto, px4 or ardupilot, got {autopilot!r}")
+        self.target_system = target_system
+        self.forced: modes.AutopilotName | None = (
+            None if autopilot == "auto" else autopilot)  # type: ignore[assignment]
+        self.heartbeat: Heartbeat | None = None
+        self.attitude: Attitude | None = None
+        self.local_position: LocalPosition | None = None
+        self.thrust: Scalar | None = None
+        """ATTITUDE_TARGET.thrust."""
+        self.imu_zacc: Scalar | None = None
+        """HIGHRES_IMU.zacc (specific force along body z, FRD) [m/s²]."""
+        self.landed_state: Scalar | None = None
+        self.home_amsl_m: Scalar | None = None
+        self.sys_status: Any = None
+        self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=32)
+        self.rejected: dict[str, int] = {}
+        """Messages dropped for bad values, by kind."""
+        self.mismatch = False
+        """A HEARTBEAT said a different autopilot than ``--autopilot`` forced."""
+
+    @property
+    def autopilot(self) -> modes.AutopilotName | None:
+        if self.forced is not None:
+            return self.forced
+        return self.heartbeat.autopilot if self.heartbeat else None
+
+    def _reject(self, kind: str) -> None:
+        self.rejected[kind] = self.rejected.get(kind, 0) + 1
+
+    def receive(self, msg: Any, sysid: int, compid: int, now: float) -> None:
+        """Offer one decoded message from ``(sysid, compid)`` received at ``now`` [s]."""
+        if sysid != self.target_system:
+            return
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            ap = modes.detect_autopilot(msg)
+            if ap is None or compid != 1:
+                return
+            if self.forced is not None and ap != self.forced:
+                self.mismatch = True
+            name = self.forced or ap
+            self.heartbeat = Heartbeat(
+                autopilot=ap, custom_mode=int(msg.custom_mode), base_mode=int(msg.base_mode),
+                mode=modes.decode_custom_mode(name, int(msg.custom_mode)),
+                armed=modes.is_armed(int(msg.base_mode)), system_status=int(msg.system_status),
+                t_s=now)
+        elif kind == "ATTITUDE":
+            v = (msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+            if not _finite(*v):
+                self._reject(kind)
+                return
+            self.attitude = Attitude(int(msg.time_boot_ms), (v[0], v[1], v[2]),
+                                     (v[3], v[4], v[5]), now)
+        elif kind == "LOCAL_POSITION_NED":
+            v = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+            if not _finite(*v):
+                self._reject(kind)
+                return
+            self.local_position = LocalPosition(int(msg.time_boot_ms), (v[0], v[1], v[2]),
+                                                (v[3], v[4], v[5]), now)
+        elif kind == "ATTITUDE_TARGET":
+            if not (_finite(msg.thrust) and 0.0 <= msg.thrust <= 1.0):
+                self._reject(kind)
+                return
+            self.thrust = Scalar(float(msg.thrust), now)
+        elif kind == "HIGHRES_IMU":
+            if not _finite(msg.zacc):
+                self._reject(kind)
+                return
+            self.imu_zacc = Scalar(float(msg.zacc), now)
+        elif kind == "EXTENDED_SYS_STATE":
+            self.landed_state = Scalar(float(msg.landed_state), now)
+        elif kind == "GLOBAL_POSITION_INT":
+            self.home_amsl_m = Scalar((msg.alt - msg.relative_alt) / 1000.0, now)
+        elif kind == "SYS_STATUS":
+            self.sys_status = msg
+        elif kind == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(
+                "utf-8", "replace")
+            self.statustexts.append((now, int(msg.severity), text.rstrip("\x00")))
+
+    # -- ages and readiness ----------------------------------------------------------------
+
+    @staticmethod
+    def age(item: Any, now: float) -> float:
+        """Seconds since ``item`` arrived; inf if never."""
+        return math.inf if item is None else now - float(item.t_s)
+
+    def telemetry_age(self, now: float) -> float:
+        """Age of the older of ATTITUDE and LOCAL_POSITION_NED (both are needed each tick)."""
+        return max(self.age(self.attitude, now), self.age(self.local_position, now))
+
+    def thrust_age(self, now: float) -> float:
+        return min(self.age(self.thrust, now), self.age(self.imu_zacc, now))
+
+
+def thrust_from_imu(zacc_frd_m_s2: float, hover_thrust_norm: float, gravity_m_s2: float) -> float:
+    """Normalised collective thrust from HIGHRES_IMU's body-z specific force (FRD, about −g in
+    hover): ``hover_thrust_norm · (−zacc) / g``, clipped to [0, 1].
+
+    A fallback only: the accelerometer also feels the tether (and drag), so the ESO then sees
+    the tether's body-z component as thrust and estimates only the rest of the force. Prefer
+    ATTITUDE_TARGET.thrust (what the core's model expects).
+    """
+    return min(1.0, max(0.0, hover_thrust_norm * (-zacc_frd_m_s2) / gravity_m_s2))
+
+
+def quad_telemetry(att: Attitude, pos: LocalPosition, thrust_norm: float,
+                   origin_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> QuadTelemetry:
+    """The core's :class:`QuadTelemetry` (batch 1) from MAVLink values.
+
+    ATTITUDE → Φ, Θ, Ψ of FLU in ENU (:func:`protocols.attitude.euler_ned_frd_to_enu_flu`);
+    body rates FRD → FLU; LOCAL_POSITION_NED NED → ENU, plus ``origin_enu_m``: where the
+    autopilot's local origin (its home) is in the shared ENU frame of the scenario and the
+    rover's odometry [m].
+    """
+    phi, theta, psi = attitude.euler_ned_frd_to_enu_flu(*att.rpy_ned_frd_rad)
+    rates_flu = frames.frd_to_flu(np.asarray(att.rates_frd_rad_s))
+    pos_enu = frames.ned_to_enu(np.asarray(pos.pos_ned_m)) + np.asarray(origin_enu_m)
+    vel_enu = frames.ned_to_enu(np.asarray(pos.vel_ned_m_s))
+    return QuadTelemetry(att_rad=np.array([[phi, theta, psi]]), rates_rad_s=rates_flu[None],
+                         pos_m=pos_enu[None], vel_m_s=vel_enu[None],
+                         thrust_norm=np.array([float(thrust_norm)]))
+
+
+def enu_setpoint_to_ned(sp_enu: Any, origin_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+                        ) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
+    """A core setpoint row ``(7,)`` [x y z vx vy vz yaw] ENU → (position NED relative to the
+    autopilot's local origin, velocity NED, yaw NED) for SET_POSITION_TARGET_LOCAL_NED."""
+    row = np.asarray(sp_enu, dtype=float).reshape(7)
+    p = frames.enu_to_ned(row[0:3] - np.asarray(origin_enu_m))
+    v = frames.enu_to_ned(row[3:6])
+    yaw = frames.yaw_enu_to_ned(float(row[6]))
+    return ((float(p[0]), float(p[1]), float(p[2])), (float(v[0]), float(v[1]), float(v[2])),
+            float(yaw))
+
+
+__all__ = ["Attitude", "Heartbeat", "LocalPosition", "TelemetryCache", "enu_setpoint_to_ned",
+           "quad_telemetry", "thrust_from_imu"]
