@@ -31,6 +31,10 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
 @contextlib.contextmanager
 def serve(args: Sequence[str], log_path: Path) -> Iterator[subprocess.Popen[bytes]]:
     """``python -m sitl serve ARGS`` with its log in ``log_path``; stopped by PID."""
+    args = list(args)
+    if "--no-rover" not in args and "--zenoh-listen" not in args:
+        # the rover's Zenoh endpoint on a port free now, not serve's fixed default
+        args += ["--zenoh-listen", f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"]
     log = open(log_path, "wb")
     proc = subprocess.Popen([sys.executable, "-m", "sitl", "serve", *args], cwd=ROOT,
                             stdout=log, stderr=subprocess.STDOUT)

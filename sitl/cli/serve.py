@@ -1,8 +1,11 @@
-"""``skyleash-sitl serve``: the simulated world behind MAVLink endpoints (docs/sitl-mavlink.md)."""
+"""``skyleash-sitl serve``: the simulated world behind its endpoints: the quad on MAVLink
+(docs/sitl-mavlink.md) and the rover as a ROS 2 robot on Zenoh (docs/rover-zenoh.md), one
+world, one clock."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
 import time
@@ -54,6 +57,23 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--rover-start", type=lambda s: _xy(s, 3), default=[-1.0, 0.0, 0.0],
                    metavar="X,Y,YAW", help="rover's start pose, ENU [m, m, rad]")
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id")
+    rv = p.add_argument_group("rover on Zenoh")
+    rv.add_argument("--no-rover", dest="rover", action="store_false", default=True,
+                    help="do not put the rover on Zenoh (MAVLink side only)")
+    rv.add_argument("--scenario", default=None,
+                    help="scenario (built-in or TOML) for the rover's leader path, obstacles "
+                    "and role trigger; None: the rover only follows cmd_vel")
+    rv.add_argument("--rover-role", choices=("follower", "leader", "scenario"),
+                    default="follower", help="follow cmd_vel, drive the scenario path, or "
+                    "switch as the scenario's role trigger says")
+    rv.add_argument("--key-style", choices=("bridge", "rmw_zenoh"), default="bridge",
+                    help="zenoh-bridge-ros2dds keys or rmw_zenoh keys + attachment")
+    rv.add_argument("--namespace", default="", help="ROS namespace of the rover's topics")
+    rv.add_argument("--rover-record", metavar="DIR", default=None,
+                    help="write the rover's topics as a rosbag2 (MCAP) into DIR")
+    from companion import zenoh_config
+    from sitl.cli.rover import DEFAULT_LISTEN
+    zenoh_config.add_zenoh_arguments(rv, default_listen=DEFAULT_LISTEN)
     p.add_argument("--log-level", default="INFO", help="logging level")
     p.set_defaults(func=run)
 
@@ -67,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     from sitl.host import WorldHost
     from sitl.loop import apply_overrides
     from sitl.mavlink_autopilot import PARAMS, MavlinkAutopilot, sim_param_values
-    from sitl.mavlink_serve import Server, parse_endpoint
+    from sitl.mavlink_serve import parse_endpoint
 
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -96,24 +116,64 @@ def run(args: argparse.Namespace) -> int:
                           gravity_m_s2=float(np.asarray(wp.quad.gravity_m_s2).reshape(-1)[0]))
     record = open(args.record, "wb") if args.record else None
     try:
-        server = Server(host, ap, endpoints, tick_dt_s=args.tick, lockstep=args.lockstep,
-                        speedup=args.speedup, lockstep_timeout_s=args.lockstep_timeout,
-                        record=record)
-        try:
-            server.open()
-        except OSError as e:
-            print(f"skyleash-sitl serve: cannot open endpoint: {e}", file=sys.stderr)
-            return 2
-        logging.getLogger("sitl.mavlink").info(
-            "serving %s personality, %s clock%s", args.autopilot,
-            "lockstep" if args.lockstep else "real-time",
-            f" x{args.speedup:g}" if args.speedup != 1 else "")
-        try:
-            status = server.run(args.duration)
-        finally:
-            server.close()
-        logging.getLogger("sitl.mavlink").info("%s: %s", status.value, server.summary())
+        with contextlib.ExitStack() as stack:
+            tickers = []
+            if args.rover:
+                try:
+                    node = stack.enter_context(_rover_node(args, host, wp))
+                    node.set_leader({"follower": False, "leader": True,
+                                     "scenario": None}[args.rover_role])
+                except (ValueError, scenario.ScenarioError) as e:
+                    print(f"skyleash-sitl serve: {e}", file=sys.stderr)
+                    return 2
+                tickers.append(node.tick)
+            return _serve(args, host, ap, endpoints, record, tickers)
     finally:
         if record is not None:
             record.close()
+
+
+def _rover_node(args: argparse.Namespace, host: Any, wp: Any) -> Any:
+    """The Zenoh rover node on the shared world (sitl/rover_node.py's integration contract)."""
+    import numpy as np
+
+    from companion import zenoh_config
+    from protocols.zenoh_keys import KeyStyle, RoverTopics
+    from sitl import scenario
+    from sitl.cli.rover import DEFAULT_LISTEN
+    from sitl.rover_node import RoverNode, RoverNodeParams
+
+    sc = scenario.load(args.scenario) if args.scenario else None
+    params = RoverNodeParams(
+        style=KeyStyle(args.key_style), topics=RoverTopics(namespace=args.namespace),
+        clock_origin_ns=0 if args.lockstep else time.time_ns(),
+        position_sigma_m=float(np.max(wp.noise.rover_position_m)),
+        heading_sigma_rad=float(np.max(wp.noise.rover_heading_rad)),
+        **({"range_max_m": sc.roles.detection_range_m} if sc else {}))
+    conf = zenoh_config.build_config(zenoh_config.options_from_args(args), [DEFAULT_LISTEN])
+    return RoverNode(host, conf, params, rover_params=wp.rover, scenario=sc,
+                     record_dir=args.rover_record)
+
+
+def _serve(args: argparse.Namespace, host: Any, ap: Any, endpoints: Any, record: Any,
+           tickers: list[Any]) -> int:
+    from sitl.mavlink_serve import Server
+
+    server = Server(host, ap, endpoints, tick_dt_s=args.tick, lockstep=args.lockstep,
+                    speedup=args.speedup, lockstep_timeout_s=args.lockstep_timeout,
+                    record=record, tickers=tickers)
+    try:
+        server.open()
+    except OSError as e:
+        print(f"skyleash-sitl serve: cannot open endpoint: {e}", file=sys.stderr)
+        return 2
+    logging.getLogger("sitl.mavlink").info(
+        "serving %s personality, %s clock%s", args.autopilot,
+        "lockstep" if args.lockstep else "real-time",
+        f" x{args.speedup:g}" if args.speedup != 1 else "")
+    try:
+        status = server.run(args.duration)
+    finally:
+        server.close()
+    logging.getLogger("sitl.mavlink").info("%s: %s", status.value, server.summary())
     return 0
