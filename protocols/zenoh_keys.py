@@ -34,7 +34,7 @@ from protocols.errors import LocalProtocolError, RemoteProtocolError
 from protocols.ros2 import ODOMETRY, RANGE, TWIST, TWIST_STAMPED, type_hash_rihs01
 
 
-class KeyStyle(str, enum.Enum):
+class KeyStyle(enum.StrEnum):
     """Which Zenoh mapping of ROS 2 topics the rover speaks."""
 
     BRIDGE = "bridge"
