@@ -44,7 +44,10 @@ f64 = st.floats(allow_nan=False, allow_infinity=False)
 f32 = st.floats(allow_nan=False, allow_infinity=False, width=32)
 vec3s = st.tuples(f64, f64, f64)
 stamps = st.integers(min_value=0, max_value=(2**31) * 10**9 - 1)
-frame_ids = st.text(st.characters(blacklist_characters="\x00"), max_size=24)
+# any text a ROS string can carry: no NUL, no lone surrogates (not encodable as UTF-8; the
+# encoder refuses them with LocalProtocolError, tested separately)
+frame_ids = st.text(st.characters(blacklist_characters="\x00", blacklist_categories=("Cs",)),
+                    max_size=24)
 NON_FINITE_F64 = [
     struct.pack("<d", math.nan),
     struct.pack("<d", math.inf),
