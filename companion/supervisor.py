@@ -192,6 +192,10 @@ class Observation:
     rover_alive: bool = False
     role_known: bool = True
     shutdown: bool = False
+    vehicle_time_s: float | None = None
+    """The autopilot's clock [s] (ATTITUDE ``time_boot_ms``; simulated in lockstep): the
+    protocol timers (streaming before the mode request, mode confirmation, takeoff) run on it,
+    because PX4's "> 1 s of setpoints" is counted on its clock. None: use ``now``."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,6 +229,7 @@ class Supervisor:
         self.config = config or SupervisorConfig()
         self.state = State.CONNECTING
         self.entered_s = now
+        self.entered_vehicle_s = now
         self.hold_cause = HoldCause.OTHER
         self._healthy_since: float | None = None
         self._steps: list[Intent] = []
@@ -291,7 +296,8 @@ class Supervisor:
         if self._failed is not None and st in (S.TAKEOFF, S.STREAMING, S.ACTIVE):
             reason, self._failed = self._failed, None
             return E.COMMAND_FAILED, reason
-        age = now - self.entered_s
+        vt = now if o.vehicle_time_s is None else o.vehicle_time_s
+        age = vt - self.entered_vehicle_s
         if st is S.CONNECTING and quad_ok:
             return E.AUTOPILOT_FOUND, "autopilot HEARTBEAT and telemetry"
         if st is S.WAIT_POSITION and quad_ok and rover_ok:
@@ -310,7 +316,7 @@ class Supervisor:
             if o.mode == o.control_mode and self._mode_requested_s is not None:
                 return E.MODE_CONFIRMED, f"HEARTBEAT shows {o.mode}"
             if (self._mode_requested_s is not None
-                    and now - self._mode_requested_s > c.mode_confirm_timeout_s):
+                    and vt - self._mode_requested_s > c.mode_confirm_timeout_s):
                 return E.TIMEOUT, f"{o.control_mode} not shown in HEARTBEAT within " \
                                   f"{c.mode_confirm_timeout_s} s (mode {o.mode})"
         if st is S.HOLD and self._healthy_since is not None \
@@ -321,6 +327,7 @@ class Supervisor:
 
     def _enter(self, state: State, event: Event, now: float, o: Observation) -> list[Intent]:
         self.state, self.entered_s = state, now
+        self.entered_vehicle_s = now if o.vehicle_time_s is None else o.vehicle_time_s
         self._awaiting, self._failed, self._mode_requested_s = None, None, None
         self._steps = []
         out: list[Intent] = []
@@ -351,9 +358,10 @@ class Supervisor:
         if self.state is S.TAKEOFF and self._awaiting is None and self._steps:
             self._awaiting = self._steps.pop(0)
             commands.append(self._awaiting)
+        vt = now if o.vehicle_time_s is None else o.vehicle_time_s
         if (self.state is S.STREAMING and self._mode_requested_s is None
-                and now - self.entered_s >= self.config.stream_before_mode_s):
-            self._mode_requested_s = now
+                and vt - self.entered_vehicle_s >= self.config.stream_before_mode_s):
+            self._mode_requested_s = vt
             self._awaiting = Intent.CONTROL_MODE
             commands.append(Intent.CONTROL_MODE)
         quad, rover = OUTPUTS[self.state]

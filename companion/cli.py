@@ -1,0 +1,186 @@
+"""``skyleash-companion``: the companion process (docs/companion.md).
+
+``main(argv) -> int``: 0 after a clean stop (SIGINT/SIGTERM, ``--duration``, the mission's
+end), 2 for bad flags or inputs (argparse's convention), 1 when an endpoint cannot be opened.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import os
+import signal
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+DEFAULT_MAVLINK = "udpin:127.0.0.1:14540"
+DEFAULT_ZENOH = "tcp/127.0.0.1:7448"
+"""The SITL rover's default listen endpoint (``skyleash-sitl rover``)."""
+DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:0"
+"""The companion's own peer listens on loopback, on a free port."""
+CMD_VEL_TYPES = {"twist": "geometry_msgs/msg/Twist",
+                 "twist_stamped": "geometry_msgs/msg/TwistStamped"}
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
+    return v
+
+
+def _xyz(text: str) -> tuple[float, float, float]:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y[,Z] numbers, got {text!r}") from None
+    if len(vals) == 2:
+        vals.append(0.0)
+    if len(vals) != 3:
+        raise argparse.ArgumentTypeError(f"expected X,Y[,Z], got {text!r}")
+    return (vals[0], vals[1], vals[2])
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from companion import zenoh_config
+
+    p = argparse.ArgumentParser(
+        prog="skyleash-companion", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description="The companion computer of the tethered quad-rover pair: MAVLink to the "
+        "autopilot, Zenoh to the rover, the control core in between.")
+    p.add_argument("--mavlink", default=os.environ.get("SKYLEASH_MAVLINK_URL", DEFAULT_MAVLINK),
+                   metavar="URL", help="autopilot endpoint udpin:HOST:PORT | udpout:HOST:PORT | "
+                   "tcp:HOST:PORT (default from SKYLEASH_MAVLINK_URL)")
+    p.add_argument("--autopilot", choices=("auto", "px4", "ardupilot"), default="auto",
+                   help="autopilot flavour; auto: from HEARTBEAT.autopilot")
+    p.add_argument("--target-system", type=int, default=1, help="the autopilot's sysid")
+    p.add_argument("--sysid", type=int, default=1,
+                   help="our MAVLink sysid (same system as the autopilot, as a companion is)")
+    p.add_argument("--hold-mode", default=None,
+                   help="hold mode name (default: AUTO.LOITER for PX4, LOITER for ArduPilot; "
+                   "BRAKE also works on ArduPilot)")
+    p.add_argument("--zenoh", default=DEFAULT_ZENOH, metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (the rover, a router or a bridge); '' "
+                   "for none (then give --zenoh-connect or --zenoh-config)")
+    zenoh_config.add_zenoh_arguments(p, default_listen=DEFAULT_ZENOH_LISTEN)
+    p.add_argument("--namespace", default="", help="the rover's ROS namespace")
+    p.add_argument("--key-style", choices=("bridge", "rmw_zenoh"), default="bridge",
+                   help="zenoh-bridge-ros2dds keys, or rmw_zenoh keys + attachment")
+    p.add_argument("--domain-id", type=int, default=0, help="ROS_DOMAIN_ID (rmw_zenoh keys)")
+    p.add_argument("--cmd-vel-topic", default="cmd_vel", help="the rover's velocity topic")
+    p.add_argument("--odom-topic", default="odom", help="the rover's odometry topic")
+    p.add_argument("--cmd-vel-type", choices=sorted(CMD_VEL_TYPES), default="twist",
+                   help="geometry_msgs Twist or TwistStamped (Jazzy diff_drive_controller)")
+    p.add_argument("--scenario", default="circle", metavar="FILE.toml|NAME",
+                   help="mission: the quad's path and altitude, the role triggers, parameters")
+    p.add_argument("--params", default=None, metavar="FILE.toml",
+                   help="core parameter overrides (dotted keys, as --param of skyleash-sitl)")
+    p.add_argument("--takeoff", type=_positive, default=None, metavar="ALT",
+                   help="arm and take off to ALT m above home when landed; without it the "
+                   "companion only joins a quad that is already flying")
+    p.add_argument("--origin", type=_xyz, default=(0.0, 0.0, 0.0), metavar="X,Y[,Z]",
+                   help="the autopilot's local origin (home) in the scenario's / rover's ENU "
+                   "frame [m]")
+    p.add_argument("--rate", type=_positive, default=50.0, metavar="HZ",
+                   help="control rate (also the core's control period)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="answer every telemetry tick as soon as it arrives (SITL lockstep) "
+                   "instead of ticking on the wall clock")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S",
+                   help="stop after S s of the autopilot's clock (default: the mission's end "
+                   "or a signal)")
+    p.add_argument("--record", default=None, metavar="FILE.tlog",
+                   help="record the MAVLink traffic in and out as a .tlog")
+    p.add_argument("--log-level", default="INFO",
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)   # bad flags: argparse prints the reason and exits 2
+    logging.basicConfig(level=getattr(logging, args.log_level),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return run(args, parser)
+
+
+def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from companion import mission as mi
+    from companion import zenoh_config
+    from companion.core import core as cc
+    from companion.core.params import ParameterError
+    from companion.mavlink_link import MavlinkLink, parse_url
+    from companion.rover_link import RoverLink
+    from companion.runtime import Runtime, RuntimeConfig
+    from companion.supervisor import Supervisor, SupervisorConfig
+    from protocols.errors import LocalProtocolError
+    from protocols.zenoh_keys import RoverTopics, rover_keys
+
+    try:
+        url = parse_url(args.mavlink)
+        m = mi.load(args.scenario)
+        cp = cc.CoreParams(control_dt_s=1.0 / args.rate)
+        cp = mi.apply_core_overrides(cp, m.params)
+        if args.params:
+            cp = mi.apply_core_overrides(cp, mi.load_params_file(args.params))
+        topics = RoverTopics(namespace=args.namespace, cmd_vel=args.cmd_vel_topic,
+                             cmd_vel_type=CMD_VEL_TYPES[args.cmd_vel_type], odom=args.odom_topic)
+        keys = rover_keys(args.key_style, topics, domain_id=args.domain_id)
+        zopts = zenoh_config.options_from_args(args)
+        if args.zenoh:
+            zopts = dataclasses.replace(zopts, connect=(*zopts.connect, args.zenoh))
+        zconf = zenoh_config.build_config(zopts, [DEFAULT_ZENOH_LISTEN])
+        core = cc.CompanionCore(cp)
+    except (ValueError, ParameterError, LocalProtocolError) as e:
+        parser.exit(2, f"skyleash-companion: error: {e}\n")
+    ap = args.autopilot
+    sup_cfg = SupervisorConfig(takeoff_alt_m=args.takeoff)
+    record = open(args.record, "wb") if args.record else None
+    mav = MavlinkLink(url, autopilot=ap, sysid=args.sysid, target_system=args.target_system,
+                      rate_hz=args.rate, hold_mode=args.hold_mode, record=record)
+    log = logging.getLogger("skyleash.companion")
+    try:
+        try:
+            mav.open()
+        except OSError as e:
+            print(f"skyleash-companion: cannot open MAVLink {url}: {e}", file=sys.stderr)
+            return 1
+        try:
+            rover = RoverLink(zconf, keys, cmd_vel_type=CMD_VEL_TYPES[args.cmd_vel_type]).open()
+        except Exception as e:   # zenoh raises its own ZError
+            print(f"skyleash-companion: cannot open Zenoh session: {e}", file=sys.stderr)
+            mav.close()
+            return 1
+        sup = Supervisor(sup_cfg, now=0.0)
+        rt = Runtime(mav, rover, core, m, mi.ScenarioRoles(m), sup,
+                     RuntimeConfig(rate_hz=args.rate, lockstep=args.lockstep,
+                                   duration_s=args.duration, takeoff_alt_m=args.takeoff,
+                                   origin_enu_m=args.origin))
+
+        def on_signal(signum: int, frame: Any) -> None:
+            rt.stop_requested, rt.stop_reason = True, signal.Signals(signum).name
+
+        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        log.info("event=start mavlink=%s autopilot=%s zenoh=%s keys=cmd_vel:%s,odom:%s,alive:%s "
+                 "scenario=%s rate_hz=%g lockstep=%s takeoff=%s", url, ap, args.zenoh,
+                 keys.cmd_vel, keys.odom, keys.alive, m.name, args.rate, args.lockstep,
+                 args.takeoff)
+        try:
+            return rt.run()
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            rover.close()
+            mav.close()
+    finally:
+        if record is not None:
+            record.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,378 @@
+"""The companion's MAVLink adapter: one non-blocking UDP or TCP socket around the pure pieces.
+
+Thin by design (STYLE rule 8): bytes from the socket go through :class:`protocols.mavlink.codec.
+Codec` into :class:`companion.mavlink_state.TelemetryCache` (newest values) and
+:class:`protocols.mavlink.commands.CommandSender` (ACKs); what goes out is built by pure
+functions (:mod:`protocols.mavlink.modes`, :mod:`protocols.mavlink.setpoints`). The only
+per-autopilot knowledge here is the mapping of the supervisor's intents to commands and the
+stream requests (mavlink-facts §2.3–2.6, §3.3–3.5):
+
+============  =================================  ==========================================
+intent        PX4                                ArduPilot (Copter)
+============  =================================  ==========================================
+streams       SET_MESSAGE_INTERVAL (ATTITUDE,    REQUEST_DATA_STREAM (EXTRA1, POSITION,
+              LOCAL_POSITION_NED, ATTITUDE_      EXTENDED_STATUS, RAW_SENSORS) *and*
+              TARGET 50 Hz; EXTENDED_SYS_STATE)  SET_MESSAGE_INTERVAL (the same ids)
+arm           ARM_DISARM(1), unused params NaN   ARM_DISARM(1), unused params 0
+takeoff       NAV_TAKEOFF, param7 = home AMSL +  NAV_TAKEOFF, param7 = ALT above home
+              ALT (PX4's param7 is AMSL)         (from GUIDED: the sequence sets it first)
+control mode  DO_SET_MODE OFFBOARD (main 6)      DO_SET_MODE GUIDED (4)
+hold mode     DO_SET_MODE AUTO.LOITER            DO_SET_MODE LOITER (5) or BRAKE (17)
+setpoint      SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED, position + yaw (mask 2552), echoing
+              the newest ATTITUDE ``time_boot_ms`` (what the SITL's lockstep waits for)
+============  =================================  ==========================================
+
+Endpoints: ``udpin:HOST:PORT`` (bind; answer whoever sent last — PX4 SITL's offboard link sends
+to 14540), ``udpout:HOST:PORT`` (send there from an ephemeral port), ``tcp:HOST:PORT`` (connect,
+reconnect every second while down — ArduPilot SITL's 5760). UDP input is decoded one datagram
+at a time (the codec is reset at each boundary: reliability.md §0.6).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import socket
+import time
+from typing import Any, BinaryIO
+
+from pymavlink.dialects.v20 import common as mav
+
+from companion.mavlink_state import TelemetryCache, enu_setpoint_to_ned
+from companion.supervisor import Intent
+from protocols.errors import LocalProtocolError
+from protocols.mavlink import modes, setpoints
+from protocols.mavlink.codec import Codec, Frame
+from protocols.mavlink.commands import CommandOutcome, CommandResult, CommandSender
+from protocols.mavlink.tlog import TlogWriter
+
+log = logging.getLogger("skyleash.companion.mavlink")
+
+CMD_NAV_TAKEOFF, CMD_DO_SET_MODE, CMD_ARM_DISARM, CMD_SET_MESSAGE_INTERVAL = 22, 176, 400, 511
+MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_ATTITUDE_TARGET = 30, 32, 83
+MSG_HIGHRES_IMU, MSG_EXTENDED_SYS_STATE, MSG_GLOBAL_POSITION_INT = 105, 245, 33
+# MAV_DATA_STREAM ids (ArduPilot's groups)
+STREAM_RAW_SENSORS, STREAM_EXTENDED_STATUS, STREAM_POSITION, STREAM_EXTRA1 = 1, 2, 6, 10
+STREAM_REQUEST_PERIOD_S = 5.0
+"""Stream requests are repeated this often until the telemetry flows (a lost request, or an
+autopilot that rebooted)."""
+HEARTBEAT_PERIOD_S = 1.0
+POSITION_YAW_MASK = setpoints.type_mask(position=True, yaw=True)   # 2552, MAVSDK's
+POSITION_MASK = setpoints.type_mask(position=True)                 # 3576
+
+
+@dataclasses.dataclass(frozen=True)
+class MavlinkUrl:
+    kind: str
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"{self.kind}:{self.host}:{self.port}"
+
+
+def parse_url(url: str) -> MavlinkUrl:
+    """``udpin:HOST:PORT`` | ``udpout:HOST:PORT`` | ``tcp:HOST:PORT`` (``://`` also accepted);
+    raises ValueError saying what is wrong."""
+    s = url.replace("://", ":", 1)
+    parts = s.rsplit(":", 2)
+    if len(parts) != 3 or parts[0] not in ("udpin", "udpout", "tcp"):
+        raise ValueError(f"bad MAVLink URL {url!r}: expected udpin:HOST:PORT, "
+                         "udpout:HOST:PORT or tcp:HOST:PORT")
+    kind, host, port_s = parts
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise ValueError(f"bad port in MAVLink URL {url!r}") from None
+    if not 0 < port < 65536:
+        raise ValueError(f"port out of range in MAVLink URL {url!r}")
+    return MavlinkUrl(kind, host or "127.0.0.1", port)
+
+
+def intent_commands(intent: Intent, autopilot: modes.AutopilotName, *, armed: bool,
+                    takeoff_alt_m: float | None, home_amsl_m: float | None,
+                    hold_mode: str) -> list[tuple[int, tuple[float, ...]]]:
+    """(command id, params) for a supervisor intent on ``autopilot`` (table in the module
+    docstring). Pure; raises LocalProtocolError when it cannot be built (PX4 takeoff without
+    a known home altitude)."""
+    nan = math.nan
+    unused = nan if autopilot == "px4" else 0.0
+    if intent is Intent.ARM:
+        return [(CMD_ARM_DISARM, (1.0, 0.0, unused, unused, unused, unused, unused))]
+    if intent is Intent.TAKEOFF:
+        if takeoff_alt_m is None:
+            raise LocalProtocolError("takeoff without an altitude")
+        if autopilot == "px4":
+            if home_amsl_m is None:
+                raise LocalProtocolError("PX4 takeoff needs home's AMSL altitude "
+                                         "(GLOBAL_POSITION_INT not received)")
+            return [(CMD_NAV_TAKEOFF, (nan, nan, nan, nan, nan, nan, home_amsl_m + takeoff_alt_m))]
+        return [(CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, takeoff_alt_m))]
+    if intent is Intent.CONTROL_MODE:
+        name = "OFFBOARD" if autopilot == "px4" else "GUIDED"
+        return [(CMD_DO_SET_MODE, modes.do_set_mode_params(autopilot, name, armed=armed))]
+    if intent is Intent.HOLD_MODE:
+        return [(CMD_DO_SET_MODE, modes.do_set_mode_params(autopilot, hold_mode, armed=armed))]
+    raise LocalProtocolError(f"unknown intent {intent!r}")
+
+
+def takeoff_steps(autopilot: modes.AutopilotName) -> tuple[Intent, ...]:
+    """The takeoff sequence: ArduCopter takes off only from GUIDED (mavlink-facts §3.4), so
+    the control mode comes first there; PX4 arms and takes off from its hold mode."""
+    if autopilot == "ardupilot":
+        return (Intent.CONTROL_MODE, Intent.ARM, Intent.TAKEOFF)
+    return (Intent.ARM, Intent.TAKEOFF)
+
+
+def control_mode_name(autopilot: modes.AutopilotName) -> str:
+    return "OFFBOARD" if autopilot == "px4" else "GUIDED"
+
+
+def default_hold_mode(autopilot: modes.AutopilotName) -> str:
+    return "AUTO.LOITER" if autopilot == "px4" else "LOITER"
+
+
+Commands = list[tuple[int, tuple[float, ...]]]
+
+
+def stream_requests(autopilot: modes.AutopilotName, rate_hz: float, *,
+                    target_system: int = 1) -> tuple[list[Any], Commands]:
+    """(messages, commands) asking for the telemetry the companion needs at ``rate_hz``."""
+    us = 1e6 / rate_hz
+    cmds: Commands = [
+        (CMD_SET_MESSAGE_INTERVAL, (float(mid), interval, 0.0, 0.0, 0.0, 0.0, 0.0))
+        for mid, interval in ((MSG_ATTITUDE, us), (MSG_LOCAL_POSITION_NED, us),
+                              (MSG_ATTITUDE_TARGET, us), (MSG_EXTENDED_SYS_STATE, 2e5))]
+    msgs: list[Any] = []
+    if autopilot == "ardupilot":
+        hz = max(1, round(rate_hz))
+        for sid, r in ((STREAM_EXTRA1, hz), (STREAM_POSITION, hz), (STREAM_EXTENDED_STATUS, 5),
+                       (STREAM_RAW_SENSORS, hz)):
+            msgs.append(mav.MAVLink_request_data_stream_message(target_system, 1, sid, r, 1))
+    return msgs, cmds
+
+
+class MavlinkLink:
+    """The socket adapter (module docstring). Not thread-safe; called from the runtime loop."""
+
+    def __init__(self, url: MavlinkUrl, *, autopilot: str = "auto", sysid: int = 1,
+                 compid: int = mav.MAV_COMP_ID_ONBOARD_COMPUTER, target_system: int = 1,
+                 rate_hz: float = 50.0, hold_mode: str | None = None,
+                 record: BinaryIO | None = None) -> None:
+        self.url = url
+        self.codec = Codec(sysid, compid)
+        self.cache = TelemetryCache(target_system=target_system, autopilot=autopilot)
+        self.commands = CommandSender(own_system=sysid, own_component=compid,
+                                      target_system=target_system, target_component=1)
+        self.target_system = target_system
+        self.rate_hz = rate_hz
+        self._hold_mode = hold_mode
+        self._tlog = TlogWriter(record) if record is not None else None
+        self._sock: socket.socket | None = None
+        self._peer: tuple[str, int] | None = None
+        self._tcp_up = False
+        self._tcp_retry_s = 0.0
+        self._last_heartbeat_s = -math.inf
+        self._last_streams_s = -math.inf
+        self._intents: dict[int, Intent] = {}
+        self._outcomes: list[tuple[Intent, CommandOutcome]] = []
+        self.tx = self.rx = self.tx_errors = 0
+        self.boot_s = time.monotonic()
+
+    # -- plumbing ---------------------------------------------------------------------------
+
+    def open(self) -> MavlinkLink:
+        if self.url.kind == "tcp":
+            self._tcp_connect(time.monotonic())
+            return self
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setblocking(False)
+        if self.url.kind == "udpin":
+            s.bind((self.url.host, self.url.port))
+        else:
+            self._peer = (self.url.host, self.url.port)
+        self._sock = s
+        return self
+
+    def _tcp_connect(self, now: float) -> None:
+        self._tcp_retry_s = now + 1.0
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        s.setblocking(False)
+        err = s.connect_ex((self.url.host, self.url.port))
+        if err not in (0, 115, 36, 10035):   # EINPROGRESS on Linux/macOS/Windows
+            s.close()
+            return
+        self._sock, self._tcp_up = s, True
+        self.codec.reset()
+
+    def _tcp_drop(self, why: str) -> None:
+        if self._sock is not None:
+            self._sock.close()
+        if self._tcp_up:
+            log.warning("MAVLink %s: connection lost (%s); reconnecting every 1 s", self.url, why)
+        self._sock, self._tcp_up = None, False
+
+    def fileno(self) -> int | None:
+        return self._sock.fileno() if self._sock is not None else None
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    # -- receive ----------------------------------------------------------------------------
+
+    def poll(self, now: float) -> int:
+        """Drain the socket without blocking; returns the number of messages decoded."""
+        if self.url.kind == "tcp" and self._sock is None:
+            if now >= self._tcp_retry_s:
+                self._tcp_connect(now)
+            return 0
+        s = self._sock
+        if s is None:
+            return 0
+        n = 0
+        for _ in range(512):
+            try:
+                if self.url.kind == "tcp":
+                    data = s.recv(65536)
+                    if not data:
+                        self._tcp_drop("closed by peer")
+                        break
+                    frames = self.codec.receive_frames(data)
+                else:
+                    data, addr = s.recvfrom(65536)
+                    if self.url.kind == "udpin":
+                        self._peer = addr
+                    frames = self.codec.receive_frames(data) + list(self.codec.reset())
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as e:    # ICMP unreachable on UDP, reset on TCP
+                if self.url.kind == "tcp":
+                    self._tcp_drop(str(e))
+                break
+            for fr in frames:
+                if isinstance(fr, Frame):
+                    n += 1
+                    self._on_frame(fr, now)
+        self.rx += n
+        return n
+
+    def _on_frame(self, fr: Frame, now: float) -> None:
+        if self._tlog is not None:
+            self._tlog.write(int(time.time() * 1e6), fr.raw)
+        msg = fr.msg
+        self.cache.receive(msg, fr.header.sysid, fr.header.compid, now)
+        if fr.header.sysid == self.target_system and self.commands.receive(msg, now):
+            while (o := self.commands.next_outcome()) is not None:
+                self._collect(o)
+
+    def _collect(self, o: CommandOutcome) -> None:
+        intent = self._intents.pop(o.handle, None)
+        if intent is not None:
+            self._outcomes.append((intent, o))
+        elif o.command == CMD_SET_MESSAGE_INTERVAL and not o.result.ok:
+            log.debug("SET_MESSAGE_INTERVAL refused: %s", o.result.name)
+
+    def outcomes(self) -> list[tuple[Intent, CommandOutcome]]:
+        """Finished intent commands since the last call."""
+        out, self._outcomes = self._outcomes, []
+        return out
+
+    # -- send -------------------------------------------------------------------------------
+
+    def _send(self, msg: Any) -> None:
+        raw = self.codec.encode(msg)
+        if self._tlog is not None:
+            self._tlog.write(int(time.time() * 1e6), raw)
+        s = self._sock
+        if s is None:
+            return
+        try:
+            if self.url.kind == "tcp":
+                s.send(raw)   # a full buffer drops this frame; newer values follow
+            elif self._peer is not None:
+                s.sendto(raw, self._peer)
+            else:
+                return
+            self.tx += 1
+        except (BlockingIOError, InterruptedError):
+            self.tx_errors += 1
+        except OSError as e:
+            self.tx_errors += 1
+            if self.url.kind == "tcp":
+                self._tcp_drop(str(e))
+
+    @property
+    def autopilot(self) -> modes.AutopilotName | None:
+        return self.cache.autopilot
+
+    def service(self, now: float) -> None:
+        """Periodic output: our HEARTBEAT (1 Hz), stream requests until telemetry flows,
+        command (re)sends and timeouts."""
+        if now - self._last_heartbeat_s >= HEARTBEAT_PERIOD_S:
+            self._last_heartbeat_s = now
+            self._send(mav.MAVLink_heartbeat_message(
+                mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                mav.MAV_STATE_ACTIVE, 3))
+        ap = self.autopilot
+        if (ap is not None and self.cache.heartbeat is not None
+                and self.cache.telemetry_age(now) > 0.5
+                and now - self._last_streams_s >= STREAM_REQUEST_PERIOD_S):
+            self._last_streams_s = now
+            msgs, cmds = stream_requests(ap, self.rate_hz, target_system=self.target_system)
+            for m in msgs:
+                self._send(m)
+            for cid, params in cmds:
+                if self.commands.pending(cid) == 0:
+                    self.commands.submit(cid, params, now)
+            log.info("MAVLink %s: %s detected; requesting telemetry at %g Hz", self.url, ap,
+                     self.rate_hz)
+        for m in self.commands.messages_to_send(now):
+            self._send(m)
+        while (o := self.commands.next_outcome()) is not None:
+            self._collect(o)
+
+    def request(self, intent: Intent, now: float, *, takeoff_alt_m: float | None = None) -> None:
+        """Issue a supervisor intent; its outcome comes back through :meth:`outcomes`."""
+        ap = self.autopilot
+        hb = self.cache.heartbeat
+        if ap is None:
+            raise LocalProtocolError("no autopilot detected yet")
+        home = self.cache.home_amsl_m.value if self.cache.home_amsl_m is not None else None
+        hold = self._hold_mode or default_hold_mode(ap)
+        for cid, params in intent_commands(intent, ap, armed=bool(hb and hb.armed),
+                                           takeoff_alt_m=takeoff_alt_m, home_amsl_m=home,
+                                           hold_mode=hold):
+            self._intents[self.commands.submit(cid, params, now)] = intent
+        for m in self.commands.messages_to_send(now):
+            self._send(m)
+
+    def fail_intent(self, intent: Intent) -> None:
+        """Report an intent that could not even be built as failed (no command sent)."""
+        self._outcomes.append((intent, CommandOutcome(-1, 0, CommandResult.FAILED, 0, 0.0, 0.0)))
+
+    def time_boot_ms(self, now: float) -> int:
+        """The newest ATTITUDE ``time_boot_ms`` (the lockstep answer), else our own."""
+        att = self.cache.attitude
+        if att is not None:
+            return att.time_boot_ms
+        return int((now - self.boot_s) * 1000) & 0xFFFFFFFF
+
+    def send_setpoint(self, sp_enu: Any, now: float,
+                      origin_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED for a core setpoint row ``[x y z vx vy vz yaw]`` ENU:
+        position and yaw (velocity is not sent: the core's quad follower has no velocity
+        feed-forward by default, and ArduPilot would treat pos+vel as a trajectory)."""
+        ap = self.autopilot
+        pos, _vel, yaw = enu_setpoint_to_ned(sp_enu, origin_enu_m)
+        msg = setpoints.position_target_local_ned(
+            self.time_boot_ms(now), pos, None, yaw, target_system=self.target_system,
+            target_component=1, autopilot=ap)
+        self._send(msg)
+
+
+__all__ = ["MavlinkLink", "MavlinkUrl", "control_mode_name", "default_hold_mode",
+           "intent_commands", "parse_url", "stream_requests", "takeoff_steps"]

@@ -1,0 +1,373 @@
+"""The companion's loop: newest telemetry → supervisor → core → setpoint and cmd_vel.
+
+One thread, tick-driven (STYLE rule 8). Each tick:
+
+1. drain the MAVLink socket and the Zenoh rings (never blocking), service the link (our
+   HEARTBEAT, stream requests, command retries), hand ACK outcomes to the supervisor;
+2. build the supervisor's :class:`~companion.supervisor.Observation` (ages on the wall clock)
+   and take its :class:`~companion.supervisor.Decision`; log a transition as one structured
+   line; issue its one-shot commands;
+3. outputs as the decision says: in ACTIVE the core steps on :class:`CoreInputs` built as
+   ``sitl.loop`` builds them (the quad's telemetry, the rover's odometry, the role, the
+   mission row at the mission time) and its quad setpoint goes out as
+   SET_POSITION_TARGET_LOCAL_NED (NED, ``time_boot_ms`` echoing the newest ATTITUDE's), its
+   ``cmd_vel`` goes to the rover when it follows (nothing when the rover leads: its own planner
+   drives it); elsewhere the quad gets the takeoff target or the latched hold position and the
+   rover zero velocity.
+
+Clocks: link watchdogs run on the wall clock (``time.monotonic``); the core, the mission and
+the supervisor's protocol timers (> 1 s of streaming before OFFBOARD, mode confirmation) run
+on the autopilot's clock, the newest ATTITUDE ``time_boot_ms`` — the simulated clock in
+lockstep, the autopilot's boot clock on a real vehicle.
+
+Pacing: a fixed wall-clock rate (``--rate``, 50 Hz), or with ``lockstep`` one tick per new
+ATTITUDE ``time_boot_ms``, answered as soon as it arrives (the SITL then advances as fast as
+both sides compute), plus a wall-clock watchdog tick every period while no telemetry comes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import selectors
+import statistics
+import time
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from companion import supervisor as sv
+from companion.core import core as cc
+from companion.core import roles
+from companion.core.telemetry import RoverOdometry
+from companion.mavlink_link import MavlinkLink, control_mode_name, takeoff_steps
+from companion.mavlink_state import (
+    LANDED_STATE_IN_AIR,
+    LANDED_STATE_ON_GROUND,
+    quad_telemetry,
+    thrust_from_imu,
+)
+from companion.mission import Mission
+from companion.rover_link import RoverLink
+from protocols import frames
+from protocols.errors import LocalProtocolError
+from protocols.mavlink.commands import CommandResult
+
+log = logging.getLogger("skyleash.companion")
+STOP_GRACE_S = 2.0
+"""After STOPPED, keep ticking (rover zero, hold-mode ACK) at most this long [s]."""
+THRUST_MAX_AGE_S = 0.5
+
+
+class RoleSource(Protocol):
+    """Who leads: the scenario's trigger now, the role arbiter later (``None`` = not granted,
+    so both vehicles hold)."""
+
+    def role(self, mission_t_s: float, rover: RoverOdometry | None) -> int | None: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class RuntimeConfig:
+    rate_hz: float = 50.0
+    lockstep: bool = False
+    duration_s: float | None = None
+    """Stop after this much of the autopilot's clock since start [s] (None: the mission's end
+    or a signal)."""
+    takeoff_alt_m: float | None = None
+    origin_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The autopilot's local origin in the scenario's/rover's ENU frame [m]."""
+    status_period_s: float = 1.0
+
+
+@dataclasses.dataclass
+class TickStats:
+    compute_s: list[float] = dataclasses.field(default_factory=list)
+    """Per core tick: telemetry → CoreInputs → core step [s] (the companion's compute)."""
+    output_s: list[float] = dataclasses.field(default_factory=list)
+    """Per core tick: the above plus encoding and sending the setpoint and cmd_vel [s]."""
+    ticks: int = 0
+    core_ticks: int = 0
+    late: int = 0
+
+    @staticmethod
+    def _q(xs: list[float]) -> str:
+        c = sorted(xs)
+        p99 = c[min(len(c) - 1, int(0.99 * len(c)))]
+        return (f"median {1e6 * statistics.median(c):.0f} us, p99 {1e6 * p99:.0f} us, max "
+                f"{1e6 * c[-1]:.0f} us")
+
+    def summary(self) -> str:
+        if not self.compute_s:
+            return f"{self.ticks} ticks, no core ticks"
+        return (f"{self.ticks} ticks, {self.core_ticks} core ticks; compute "
+                f"{self._q(self.compute_s)}; with output {self._q(self.output_s)}; "
+                f"{self.late} late")
+
+
+def _fmt(v: float) -> str:
+    return "inf" if math.isinf(v) else f"{v:.3f}"
+
+
+class Runtime:
+    """The loop (module docstring). ``stop_requested`` is polled every tick (set it from a
+    signal handler)."""
+
+    def __init__(self, mav: MavlinkLink, rover: RoverLink, core: cc.CompanionCore,
+                 mission: Mission, role_source: RoleSource,
+                 sup: sv.Supervisor, cfg: RuntimeConfig,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.mav, self.rover, self.core = mav, rover, core
+        self.mission, self.roles, self.sup, self.cfg = mission, role_source, sup, cfg
+        self.clock = clock
+        self.stop_requested = False
+        self.stop_reason = "signal"
+        self.stats = TickStats()
+        self.mission_t_s = 0.0
+        self._last_vehicle_t: float | None = None
+        self._answered_ms: int | None = None
+        self._hold_sp: np.ndarray | None = None
+        self._takeoff_sp: np.ndarray | None = None
+        self._last_status = -math.inf
+        self._t0_vehicle: float | None = None
+        self._stopped_at: float | None = None
+        self._role: int | None = None
+        self._last_out: cc.CoreOutputs | None = None
+        self._warned_imu = False
+
+    # -- observation ------------------------------------------------------------------------
+
+    def vehicle_time(self, now: float) -> float:
+        att = self.mav.cache.attitude
+        return att.time_boot_ms / 1000.0 if att is not None else now
+
+    def _enu_pose(self) -> np.ndarray | None:
+        """The quad's current [x y z yaw] ENU (scenario frame), or None."""
+        c = self.mav.cache
+        if c.local_position is None or c.attitude is None:
+            return None
+        p = frames.ned_to_enu(np.asarray(c.local_position.pos_ned_m)) + np.asarray(
+            self.cfg.origin_enu_m)
+        yaw = frames.yaw_ned_to_enu(c.attitude.rpy_ned_frd_rad[2])
+        return np.array([p[0], p[1], p[2], yaw])
+
+    def observe(self, now: float) -> sv.Observation:
+        c = self.mav.cache
+        hb = c.heartbeat
+        ap = self.mav.autopilot
+        alt = 0.0
+        if c.local_position is not None:
+            alt = -c.local_position.pos_ned_m[2]
+        if c.landed_state is not None and c.age(c.landed_state, now) < 3.0:
+            in_air = int(c.landed_state.value) == LANDED_STATE_IN_AIR or (
+                int(c.landed_state.value) != LANDED_STATE_ON_GROUND and alt > 0.5)
+        else:
+            in_air = bool(hb and hb.armed) and alt > 0.5
+        odom = self.rover.odom.odom if self.rover.odom is not None else None
+        self._role = self.roles.role(self.mission_t_s, odom)
+        return sv.Observation(
+            autopilot_known=ap is not None and hb is not None,
+            heartbeat_age_s=c.age(hb, now), telemetry_age_s=c.telemetry_age(now),
+            in_air=in_air, altitude_m=alt, mode=hb.mode if hb else None,
+            control_mode=control_mode_name(ap) if ap else "OFFBOARD",
+            rover_odom_age_s=self.rover.odom_age(now), rover_alive=self.rover.alive,
+            role_known=self._role is not None, shutdown=self.stop_requested,
+            vehicle_time_s=self.vehicle_time(now))
+
+    # -- one tick ---------------------------------------------------------------------------
+
+    def tick(self, now: float, *, new_telemetry: bool) -> sv.Decision:
+        """One tick at wall time ``now``; ``new_telemetry``: a new ATTITUDE arrived (in
+        lockstep, only such ticks send setpoints or step the core)."""
+        self.stats.ticks += 1
+        self.mav.service(now)
+        for intent, o in self.mav.outcomes():
+            ok = o.result is CommandResult.ACCEPTED
+            if not ok:
+                log.warning("event=command_failed intent=%s command=%d result=%s attempts=%d",
+                            intent.value, o.command, o.result.name, o.attempts)
+            self.sup.command_result(intent, ok, o.result.name)
+        vt = self.vehicle_time(now)
+        if self._t0_vehicle is None and self.mav.cache.attitude is not None:
+            self._t0_vehicle = vt
+        ap = self.mav.autopilot
+        if ap is not None and self.sup.state in (sv.State.CONNECTING, sv.State.WAIT_POSITION):
+            steps = takeoff_steps(ap)   # known only once the HEARTBEAT has said which it is
+            if self.sup.config.takeoff_steps != steps:
+                self.sup.config = dataclasses.replace(self.sup.config, takeoff_steps=steps)
+        obs = self.observe(now)
+        prev_state = self.sup.state
+        d = self.sup.update(now, obs)
+        if d.transition is not None:
+            self._on_transition(d.transition, obs, now)
+        for intent in d.commands:
+            try:
+                self.mav.request(intent, now, takeoff_alt_m=self.cfg.takeoff_alt_m)
+            except LocalProtocolError as e:
+                log.error("event=command_not_sent intent=%s reason=%r", intent.value, str(e))
+                self.sup.command_result(intent, False, str(e))
+        # mission clock: advances only while the core drives
+        if self._last_vehicle_t is not None and prev_state is sv.State.ACTIVE \
+                and d.state is sv.State.ACTIVE:
+            self.mission_t_s += max(0.0, vt - self._last_vehicle_t)
+        self._last_vehicle_t = vt
+        send_quad = new_telemetry or not self.cfg.lockstep
+        self._outputs(d, now, send_quad)
+        if d.state is sv.State.ACTIVE and self.mission_t_s >= self.mission.duration_s \
+                and not self.stop_requested:
+            self.stop_requested, self.stop_reason = True, "mission complete"
+        if (self.cfg.duration_s is not None and self._t0_vehicle is not None
+                and vt - self._t0_vehicle >= self.cfg.duration_s and not self.stop_requested):
+            self.stop_requested, self.stop_reason = True, "duration reached"
+        if now - self._last_status >= self.cfg.status_period_s:
+            self._last_status = now
+            self._status(now, obs)
+        return d
+
+    def _on_transition(self, t: sv.Transition, obs: sv.Observation, now: float) -> None:
+        level = logging.WARNING if t.dst in (sv.State.HOLD, sv.State.STOPPED) else logging.INFO
+        log.log(level, "event=state_change from=%s to=%s cause=%s reason=%r t_wall=%.3f "
+                "t_vehicle=%.3f mission_t=%.2f mode=%s", t.src.value, t.dst.value,
+                t.event.value, t.reason, now, obs.vehicle_time_s, self.mission_t_s, obs.mode)
+        pose = self._enu_pose()
+        if t.dst is sv.State.TAKEOFF and pose is not None and self.cfg.takeoff_alt_m is not None:
+            self._takeoff_sp = np.array([pose[0], pose[1],
+                                         self.cfg.origin_enu_m[2] + self.cfg.takeoff_alt_m,
+                                         0, 0, 0, pose[3]])
+        if t.dst in (sv.State.STREAMING, sv.State.HOLD):
+            if pose is not None and (t.dst is sv.State.STREAMING or self.sup.quad_ok(obs)):
+                self._hold_sp = np.array([pose[0], pose[1], pose[2], 0, 0, 0, pose[3]])
+            # else: keep the last hold point (the link is down, nothing reaches it anyway)
+        if t.dst is sv.State.ACTIVE:
+            self.core.reset()   # the ESO and the admittance start from where the pair is
+        if t.dst is sv.State.STOPPED:
+            self._stopped_at = now
+
+    def _thrust(self, now: float) -> float:
+        c = self.mav.cache
+        ep = self.core.params.eso
+        hover = float(np.asarray(ep.hover_thrust_norm).reshape(-1)[0])
+        if c.thrust is not None and c.age(c.thrust, now) <= THRUST_MAX_AGE_S:
+            return c.thrust.value
+        if c.imu_zacc is not None and c.age(c.imu_zacc, now) <= THRUST_MAX_AGE_S:
+            if not self._warned_imu:
+                self._warned_imu = True
+                log.warning("no ATTITUDE_TARGET: thrust from HIGHRES_IMU (biases the tether "
+                            "force estimate by its body-z component)")
+            g = float(np.asarray(self.core.params.quad.gravity_m_s2).reshape(-1)[0])
+            return thrust_from_imu(c.imu_zacc.value, hover, g)
+        return hover
+
+    def _outputs(self, d: sv.Decision, now: float, send_quad: bool) -> None:
+        if d.quad is sv.QuadOut.CORE and send_quad:
+            t0 = time.perf_counter()
+            c = self.mav.cache
+            odom = self.rover.odom
+            if c.attitude is None or c.local_position is None or odom is None \
+                    or self._role is None:
+                return
+            tel = quad_telemetry(c.attitude, c.local_position, self._thrust(now),
+                                 self.cfg.origin_enu_m)
+            inp = cc.CoreInputs(quad=tel, rover=odom.odom,
+                                role=np.array([self._role], dtype=np.int64),
+                                quad_mission=self.mission.quad_row(self.mission_t_s)[None])
+            out = self.core.step(inp, self.vehicle_time(now))
+            t1 = time.perf_counter()
+            self._last_out = out
+            self.mav.send_setpoint(out.quad_setpoint[0], now, self.cfg.origin_enu_m)
+            if d.rover is sv.RoverOut.CORE and bool(out.rover_cmd_active[0]):
+                self.rover.publish(float(out.rover_cmd[0, 0]), float(out.rover_cmd[0, 1]))
+            self.stats.compute_s.append(t1 - t0)
+            self.stats.output_s.append(time.perf_counter() - t0)
+            self.stats.core_ticks += 1
+            return
+        if d.quad is sv.QuadOut.TAKEOFF_TARGET and send_quad and self._takeoff_sp is not None:
+            self.mav.send_setpoint(self._takeoff_sp, now, self.cfg.origin_enu_m)
+        elif d.quad is sv.QuadOut.HOLD_POSITION and send_quad and self._hold_sp is not None:
+            self.mav.send_setpoint(self._hold_sp, now, self.cfg.origin_enu_m)
+        if d.rover is sv.RoverOut.ZERO:
+            self.rover.publish(0.0, 0.0)
+
+    def _status(self, now: float, obs: sv.Observation) -> None:
+        pose = self._enu_pose()
+        odom = self.rover.odom.odom if self.rover.odom is not None else None
+        role = {roles.QUAD_LEADS: "quad", roles.ROVER_LEADS: "rover", None: "none"}.get(
+            self._role, "?")
+        hb = self.mav.cache.heartbeat
+        log.info(
+            "event=status state=%s mode=%s armed=%s in_air=%s leader=%s mission_t=%.2f "
+            "quad_enu=%s rover_enu=%s rover_cmd=%s ages_s=hb:%s,tel:%s,odom:%s alive=%s "
+            "rx=%d tx=%d core_ticks=%d", self.sup.state.value, obs.mode,
+            bool(hb and hb.armed), obs.in_air, role, self.mission_t_s,
+            "-" if pose is None else ",".join(f"{v:.2f}" for v in pose[:3]),
+            "-" if odom is None else ",".join(f"{v:.2f}" for v in odom.pos_m[0]),
+            "-" if self.rover.last_cmd is None else ",".join(
+                f"{v:.3f}" for v in self.rover.last_cmd),
+            _fmt(obs.heartbeat_age_s), _fmt(obs.telemetry_age_s), _fmt(obs.rover_odom_age_s),
+            obs.rover_alive, self.mav.rx, self.mav.tx, self.stats.core_ticks)
+
+    # -- the loop ---------------------------------------------------------------------------
+
+    def done(self, now: float) -> bool:
+        if self.sup.state is not sv.State.STOPPED or self._stopped_at is None:
+            return False
+        if now - self._stopped_at >= STOP_GRACE_S:
+            return True
+        # the hold-mode command (if any) has been answered or given up
+        return self.mav.commands.pending() == 0 and now - self._stopped_at >= 0.1
+
+    def run(self) -> int:
+        """Until STOPPED (signal, duration, mission end) and the grace period; returns 0."""
+        period = 1.0 / self.cfg.rate_hz
+        sel = selectors.DefaultSelector()
+        registered: int | None = None
+        next_tick = self.clock()
+        try:
+            while True:
+                fd = self.mav.fileno()
+                if fd != registered:
+                    if registered is not None:
+                        try:
+                            sel.unregister(registered)
+                        except (KeyError, ValueError):
+                            pass
+                    if fd is not None:
+                        sel.register(fd, selectors.EVENT_READ)
+                    registered = fd
+                now = self.clock()
+                timeout = max(0.0, next_tick - now)
+                if registered is not None:
+                    sel.select(timeout)
+                else:
+                    time.sleep(timeout)
+                now = self.clock()
+                self.mav.poll(now)
+                self.rover.poll(now)
+                att = self.mav.cache.attitude
+                new = att is not None and att.time_boot_ms != self._answered_ms
+                if self.cfg.lockstep:
+                    due = new or now >= next_tick
+                else:
+                    due = now >= next_tick
+                if not due:
+                    continue
+                if new:
+                    assert att is not None
+                    self._answered_ms = att.time_boot_ms
+                self.tick(now, new_telemetry=new)
+                if self.done(now):
+                    break
+                if now >= next_tick + period:
+                    self.stats.late += 1
+                    next_tick = now + period   # re-anchor instead of bursting
+                elif now >= next_tick:
+                    next_tick += period
+        finally:
+            sel.close()
+        log.info("event=exit reason=%r state=%s mission_t=%.2f %s", self.stop_reason,
+                 self.sup.state.value, self.mission_t_s, self.stats.summary())
+        return 0
+
+
+__all__ = ["RoleSource", "Runtime", "RuntimeConfig", "TickStats"]
