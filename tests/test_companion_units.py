@@ -1,0 +1,397 @@
+"""Unit tests of the companion process's pure parts: the supervisor table on a manual clock
+(every (state, event) pair), the command sender (ACK matching, retries, IN_PROGRESS), the
+telemetry → CoreInputs conversion against hand-computed values, the mission reader against
+sitl.scenario, and the per-autopilot command mapping."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from companion import mission as mi
+from companion import supervisor as sv
+from companion.mavlink_link import intent_commands, parse_url, stream_requests, takeoff_steps
+from companion.mavlink_state import (
+    Attitude,
+    LocalPosition,
+    TelemetryCache,
+    enu_setpoint_to_ned,
+    quad_telemetry,
+    thrust_from_imu,
+)
+from protocols import attitude
+from protocols.mavlink.commands import CommandResult, CommandSender, CommandTiming
+
+S, E = sv.State, sv.Event
+
+# --- the supervisor table ---------------------------------------------------------------------
+
+EXPECTED_MOVES = {
+    (S.CONNECTING, E.AUTOPILOT_FOUND): S.WAIT_POSITION,
+    (S.WAIT_POSITION, E.READY_ON_GROUND): S.TAKEOFF,
+    (S.WAIT_POSITION, E.READY_IN_AIR): S.STREAMING,
+    (S.WAIT_POSITION, E.QUAD_LINK_LOST): S.CONNECTING,
+    (S.TAKEOFF, E.TAKEOFF_DONE): S.STREAMING,
+    (S.STREAMING, E.MODE_CONFIRMED): S.ACTIVE,
+    (S.ACTIVE, E.MODE_LOST): S.HOLD,
+    (S.HOLD, E.LINKS_OK): S.STREAMING,
+}
+for _s in (S.TAKEOFF, S.STREAMING, S.ACTIVE):
+    for _e in (E.QUAD_LINK_LOST, E.ROVER_LINK_LOST, E.COMMAND_FAILED):
+        EXPECTED_MOVES[(_s, _e)] = S.HOLD
+for _s in (S.STREAMING, S.ACTIVE):
+    EXPECTED_MOVES[(_s, E.NO_ROLE)] = S.HOLD
+for _s in (S.TAKEOFF, S.STREAMING):
+    EXPECTED_MOVES[(_s, E.TIMEOUT)] = S.HOLD
+for _s in S:
+    if _s is not S.STOPPED:
+        EXPECTED_MOVES[(_s, E.SHUTDOWN)] = S.STOPPED
+
+
+@pytest.mark.parametrize("state", list(S), ids=lambda s: s.value)
+@pytest.mark.parametrize("event", list(E), ids=lambda e: e.value)
+def test_every_pair_of_the_table(state, event):
+    """All |S|×|E| pairs are in the table; the moves are exactly the listed ones, the rest
+    stay; STOPPED is terminal."""
+    assert (state, event) in sv.TRANSITIONS
+    assert sv.next_state(state, event) is EXPECTED_MOVES.get((state, event), state)
+
+
+def test_table_is_complete_and_outputs_are_safe():
+    assert len(sv.TRANSITIONS) == len(S) * len(E)
+    for st, (quad, rover) in sv.OUTPUTS.items():
+        # the core commands the rover only in ACTIVE; everywhere else it is told to stop
+        assert (rover is sv.RoverOut.CORE) == (st is S.ACTIVE)
+        assert (quad is sv.QuadOut.CORE) == (st is S.ACTIVE)
+
+
+def healthy(t: float, **kw) -> sv.Observation:
+    base = dict(autopilot_known=True, heartbeat_age_s=0.1, telemetry_age_s=0.01, in_air=False,
+                altitude_m=0.0, mode="AUTO.LOITER", control_mode="OFFBOARD",
+                rover_odom_age_s=0.02, rover_alive=True, vehicle_time_s=t)
+    base.update(kw)
+    return sv.Observation(**base)
+
+
+class Flight:
+    """Drives a supervisor on a manual clock through a PX4 flight."""
+
+    def __init__(self, **cfg):
+        self.t = 0.0
+        self.sup = sv.Supervisor(sv.SupervisorConfig(**cfg), now=0.0)
+        self.cmds: list[sv.Intent] = []
+
+    def step(self, dt=0.02, **kw) -> sv.Decision:
+        self.t += dt
+        d = self.sup.update(self.t, healthy(self.t, **kw))
+        self.cmds += d.commands
+        return d
+
+    def to_active(self):
+        self.step()                                   # CONNECTING -> WAIT_POSITION
+        d = self.step()                               # -> TAKEOFF, ARM issued
+        assert d.state is S.TAKEOFF and d.commands == (sv.Intent.ARM,)
+        assert d.quad is sv.QuadOut.TAKEOFF_TARGET and d.rover is sv.RoverOut.ZERO
+        self.sup.command_result(sv.Intent.ARM, True)
+        d = self.step()
+        assert d.commands == (sv.Intent.TAKEOFF,)
+        self.sup.command_result(sv.Intent.TAKEOFF, True)
+        d = self.step(altitude_m=5.0, in_air=True)
+        assert d.state is S.TAKEOFF                   # 5.0 < 6.2 - 0.3
+        d = self.step(altitude_m=6.0, in_air=True)
+        assert d.state is S.STREAMING and d.quad is sv.QuadOut.HOLD_POSITION
+        t_stream = self.t
+        while not self.cmds or self.cmds[-1] is not sv.Intent.CONTROL_MODE:
+            d = self.step(altitude_m=6.0, in_air=True)
+        # PX4: > 1 s of setpoints before the OFFBOARD request
+        assert self.t - t_stream >= 1.2 - 1e-9
+        self.sup.command_result(sv.Intent.CONTROL_MODE, True)
+        d = self.step(altitude_m=6.0, in_air=True, mode="OFFBOARD")
+        assert d.state is S.ACTIVE and d.quad is sv.QuadOut.CORE
+        return d
+
+
+def test_takeoff_to_active_on_a_manual_clock():
+    f = Flight(takeoff_alt_m=6.2)
+    f.to_active()
+    assert [tr.dst for tr in f.sup.history] == [S.WAIT_POSITION, S.TAKEOFF, S.STREAMING,
+                                                S.ACTIVE]
+
+
+def test_no_takeoff_without_altitude_waits_on_ground_and_joins_in_air():
+    f = Flight()
+    f.step()
+    for _ in range(50):
+        assert f.step().state is S.WAIT_POSITION      # landed, no --takeoff: wait
+    assert f.step(in_air=True, altitude_m=3.0).state is S.STREAMING
+
+
+@pytest.mark.parametrize("loss,kw", [
+    ("telemetry", dict(telemetry_age_s=0.51)),
+    ("heartbeat", dict(heartbeat_age_s=1.51)),
+    ("odom", dict(rover_odom_age_s=1.01)),
+    ("liveliness", dict(rover_alive=False)),
+])
+def test_watchdogs_hold_both_and_resume_after_recovery(loss, kw):
+    f = Flight(takeoff_alt_m=6.2)
+    f.to_active()
+    air = dict(altitude_m=6.0, in_air=True, mode="OFFBOARD")
+    # just inside the limits: still ACTIVE
+    edge = {k: (v - 0.02 if isinstance(v, float) else True) for k, v in kw.items()}
+    assert f.step(**air, **edge).state is S.ACTIVE
+    d = f.step(**air, **kw)
+    assert d.state is S.HOLD and d.rover is sv.RoverOut.ZERO
+    assert d.quad is sv.QuadOut.HOLD_POSITION and sv.Intent.HOLD_MODE in d.commands
+    assert d.transition is not None and d.transition.event in (E.QUAD_LINK_LOST,
+                                                               E.ROVER_LINK_LOST)
+    hold = dict(altitude_m=6.0, in_air=True, mode="AUTO.LOITER")
+    for _ in range(10):
+        assert f.step(**hold, **kw).state is S.HOLD   # still lost
+    t_ok = f.t
+    while f.step(**hold).state is S.HOLD:
+        pass
+    assert f.sup.state is S.STREAMING and f.t - t_ok >= 1.0 - 1e-9   # recover_s
+
+
+def test_mode_lost_holds_rover_and_does_not_fight_the_pilot():
+    f = Flight(takeoff_alt_m=6.2)
+    f.to_active()
+    d = f.step(altitude_m=6.0, in_air=True, mode="POSCTL")
+    assert d.state is S.HOLD and d.rover is sv.RoverOut.ZERO
+    assert sv.Intent.HOLD_MODE not in d.commands
+    for _ in range(200):                              # 4 s healthy: no resume by itself
+        assert f.step(altitude_m=6.0, in_air=True, mode="POSCTL").state is S.HOLD
+
+
+def test_failed_command_and_timeouts_hold():
+    f = Flight(takeoff_alt_m=6.2)
+    f.step()
+    f.step()
+    f.sup.command_result(sv.Intent.ARM, False, "TEMPORARILY_REJECTED")
+    d = f.step()
+    assert d.state is S.HOLD and d.transition.event is E.COMMAND_FAILED
+    assert "arm failed" in d.transition.reason
+    # a mode request that the HEARTBEAT never confirms
+    g = Flight()
+    g.step()
+    g.step(in_air=True, altitude_m=3.0)
+    while g.sup.state is S.STREAMING:
+        g.step(in_air=True, altitude_m=3.0)
+    assert g.sup.history[-1].event is E.TIMEOUT and g.sup.state is S.HOLD
+
+
+def test_protocol_timers_run_on_the_vehicle_clock():
+    """Lockstep: 1.2 s of *vehicle* time before OFFBOARD, however fast the wall clock runs."""
+    sup = sv.Supervisor(sv.SupervisorConfig(), now=0.0)
+    wall = 0.0
+    vt = 0.0
+    for _ in range(3):
+        wall += 0.001
+        vt += 0.02
+        d = sup.update(wall, healthy(vt, in_air=True, altitude_m=3.0))
+    assert sup.state is S.STREAMING
+    entered_vt, entered_wall = sup.entered_vehicle_s, sup.entered_s
+    while sv.Intent.CONTROL_MODE not in d.commands:
+        wall += 0.001
+        vt += 0.02
+        d = sup.update(wall, healthy(vt, in_air=True, altitude_m=3.0))
+    assert vt - entered_vt == pytest.approx(1.2)      # 60 vehicle ticks of 20 ms ...
+    assert wall - entered_wall == pytest.approx(0.060)   # ... in 60 ms of wall time
+
+
+def test_shutdown_commands_hold_mode_when_flying():
+    f = Flight(takeoff_alt_m=6.2)
+    f.to_active()
+    d = f.step(altitude_m=6.0, in_air=True, mode="OFFBOARD", shutdown=True)
+    assert d.state is S.STOPPED and d.commands == (sv.Intent.HOLD_MODE,)
+    assert d.rover is sv.RoverOut.ZERO
+    g = Flight()
+    d = g.step(shutdown=True)                         # on the ground: nothing to hold
+    assert d.state is S.STOPPED and d.commands == ()
+
+
+# --- the command sender ------------------------------------------------------------------------
+
+
+def ack(cmd, result, ts=1, tc=191):
+    return mav.MAVLink_command_ack_message(cmd, result, 0, 0, ts, tc)
+
+
+def test_command_accepted_first_try():
+    cs = CommandSender(own_system=1, own_component=191)
+    h = cs.submit(400, [1.0], now=0.0)
+    (m,) = cs.messages_to_send(0.0)
+    assert (m.command, m.param1, m.confirmation, m.target_system, m.target_component) == \
+        (400, 1.0, 0, 1, 1)
+    assert cs.receive(ack(400, 0), 0.05)
+    o = cs.next_outcome()
+    assert (o.handle, o.result, o.attempts, o.finished_s) == (h, CommandResult.ACCEPTED, 1, 0.05)
+    assert cs.deadline() is None
+
+
+def test_command_retries_with_confirmation_then_times_out():
+    cs = CommandSender(own_system=1, own_component=191, timing=CommandTiming(0.5, 4))
+    cs.submit(176, [1, 6, 0], now=0.0)
+    sent = cs.messages_to_send(0.0)
+    while (d := cs.deadline()) is not None:
+        sent += cs.messages_to_send(d)
+    assert [m.confirmation for m in sent] == [0, 1, 2, 3]
+    o = cs.next_outcome()
+    assert o.result is CommandResult.TIMEOUT and o.attempts == 4 and o.finished_s == 2.0
+
+
+def test_in_progress_waits_longer_without_resending_and_acks_for_others_ignored():
+    cs = CommandSender(own_system=1, own_component=191,
+                       timing=CommandTiming(0.5, 4, in_progress_timeout_s=3.0))
+    cs.submit(22, [0] * 7, now=0.0)
+    cs.messages_to_send(0.0)
+    assert not cs.receive(ack(22, 0, ts=2), 0.1)      # for another system
+    assert not cs.receive(ack(21, 0), 0.1)            # another command
+    assert cs.receive(ack(22, 5), 0.2)                # IN_PROGRESS
+    assert cs.deadline() == pytest.approx(3.2)
+    assert cs.messages_to_send(1.0) == []             # no resend meanwhile
+    assert cs.receive(ack(22, 4), 2.0)                # FAILED
+    assert cs.next_outcome().result is CommandResult.FAILED
+    assert cs.stats.unmatched_acks == 1
+
+
+def test_same_id_queues_behind_and_rejections_map():
+    cs = CommandSender(own_system=1, own_component=191)
+    a = cs.submit(176, [1, 6], now=0.0)
+    b = cs.submit(176, [1, 4, 3], now=0.0)
+    (m1,) = cs.messages_to_send(0.0)
+    assert m1.param2 == 6
+    cs.receive(ack(176, 1), 0.1)                       # TEMPORARILY_REJECTED
+    (m2,) = cs.messages_to_send(0.1)
+    assert (m2.param2, m2.param3) == (4, 3)
+    cs.receive(ack(176, 0), 0.2)
+    o1, o2 = cs.next_outcome(), cs.next_outcome()
+    assert (o1.handle, o1.result) == (a, CommandResult.TEMPORARILY_REJECTED)
+    assert (o2.handle, o2.result) == (b, CommandResult.ACCEPTED)
+
+
+# --- telemetry -> CoreInputs ------------------------------------------------------------------
+
+
+def test_level_quad_facing_north_converts_by_hand():
+    """Level, NED yaw 0 (facing north) = ENU Ψ = π/2; north 2 m, east 1 m, 5 m up, moving
+    north at 1 m/s and climbing 0.5 m/s; FRD yaw rate +0.1 (clockwise) = FLU −0.1."""
+    att = Attitude(100, (0.0, 0.0, 0.0), (0.0, 0.0, 0.1), 0.0)
+    pos = LocalPosition(100, (2.0, 1.0, -5.0), (1.0, 0.0, -0.5), 0.0)
+    tel = quad_telemetry(att, pos, 0.4, origin_enu_m=(10.0, 20.0, 0.0))
+    np.testing.assert_allclose(tel.att_rad, [[0.0, 0.0, math.pi / 2]], atol=1e-12)
+    np.testing.assert_allclose(tel.rates_rad_s, [[0.0, 0.0, -0.1]], atol=1e-12)
+    np.testing.assert_allclose(tel.pos_m, [[11.0, 22.0, 5.0]])
+    np.testing.assert_allclose(tel.vel_m_s, [[0.0, 1.0, 0.5]])
+    np.testing.assert_allclose(tel.thrust_norm, [0.4])
+
+
+def test_roll_pitch_signs_by_hand():
+    """Facing east (NED yaw π/2 = ENU Ψ 0): FRD roll right-wing-down +0.1 is FLU Φ +0.1 (about
+    the shared forward axis); FRD nose-up pitch +0.2 is FLU Θ −0.2 (y points left)."""
+    phi, theta, psi = attitude.euler_ned_frd_to_enu_flu(0.1, 0.2, math.pi / 2)
+    assert (phi, theta, psi) == pytest.approx((0.1, -0.2, 0.0), abs=1e-12)
+    # the thrust axis of that attitude: nose up tilts thrust backwards (−x east) and right
+    # wing down tilts it to the right (−y north... i.e. south)
+    r = attitude.rotation_zyx(phi, theta, psi)
+    assert r[0, 2] < 0 and r[1, 2] < 0
+
+
+def test_euler_matrix_form_equals_closed_form_and_inverts():
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        r, p, y = rng.uniform(-1.4, 1.4), rng.uniform(-1.4, 1.4), rng.uniform(-3.1, 3.1)
+        a = attitude.euler_ned_frd_to_enu_flu(r, p, y)
+        want_psi = (math.pi / 2 - y + math.pi) % (2 * math.pi) - math.pi
+        assert a[0] == pytest.approx(r, abs=1e-9) and a[1] == pytest.approx(-p, abs=1e-9)
+        assert math.cos(a[2] - want_psi) == pytest.approx(1.0, abs=1e-12)
+        back = attitude.euler_enu_flu_to_ned_frd(*a)
+        assert back[:2] == pytest.approx((r, p), abs=1e-9)
+        assert math.cos(back[2] - y) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_setpoint_enu_to_ned_by_hand():
+    pos, vel, yaw = enu_setpoint_to_ned([11.0, 22.0, 6.2, 0.3, 0.4, 0.0, 0.0],
+                                        origin_enu_m=(10.0, 20.0, 0.0))
+    assert pos == pytest.approx((2.0, 1.0, -6.2))
+    assert vel == pytest.approx((0.4, 0.3, -0.0))
+    assert yaw == pytest.approx(math.pi / 2)          # ENU east = NED 90°
+
+
+def test_thrust_from_imu_hover_is_hover_thrust():
+    assert thrust_from_imu(-9.81, 0.383, 9.81) == pytest.approx(0.383)
+    assert thrust_from_imu(-2 * 9.81, 0.383, 9.81) == pytest.approx(0.766)
+    assert thrust_from_imu(5.0, 0.383, 9.81) == 0.0
+
+
+def test_cache_detects_autopilot_and_mode_and_rejects_bad_values():
+    c = TelemetryCache()
+    hb = mav.MAVLink_heartbeat_message(2, 12, 1 | 128, (6 << 16), 4, 3)
+    c.receive(hb, 1, 1, 1.0)
+    assert c.autopilot == "px4" and c.heartbeat.mode == "OFFBOARD" and c.heartbeat.armed
+    c.receive(mav.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), 1, 190, 1.1)   # a GCS
+    assert c.heartbeat.t_s == 1.0
+    c.receive(mav.MAVLink_attitude_message(5, float("nan"), 0, 0, 0, 0, 0), 1, 1, 1.2)
+    assert c.attitude is None and c.rejected == {"ATTITUDE": 1}
+    c.receive(mav.MAVLink_attitude_message(5, 0, 0, 0, 0, 0, 0), 2, 1, 1.2)  # other system
+    assert c.attitude is None
+    ap = TelemetryCache()
+    ap.receive(mav.MAVLink_heartbeat_message(2, 3, 81 | 8, 4, 4, 3), 1, 1, 0.0)
+    assert ap.autopilot == "ardupilot" and ap.heartbeat.mode == "GUIDED"
+    assert ap.telemetry_age(0.0) == math.inf
+
+
+# --- per-autopilot commands, URLs, mission -----------------------------------------------------
+
+
+def test_intent_commands_per_autopilot():
+    (cmd, p), = intent_commands(sv.Intent.TAKEOFF, "px4", armed=True, takeoff_alt_m=6.2,
+                                home_amsl_m=488.0, hold_mode="AUTO.LOITER")
+    assert cmd == 22 and p[6] == pytest.approx(494.2) and math.isnan(p[0])
+    (cmd, p), = intent_commands(sv.Intent.TAKEOFF, "ardupilot", armed=True, takeoff_alt_m=6.2,
+                                home_amsl_m=None, hold_mode="LOITER")
+    assert cmd == 22 and p == (0.0,) * 6 + (6.2,)
+    (cmd, p), = intent_commands(sv.Intent.CONTROL_MODE, "px4", armed=True, takeoff_alt_m=None,
+                                home_amsl_m=None, hold_mode="AUTO.LOITER")
+    assert (cmd, p[0], p[1], p[2]) == (176, 129.0, 6.0, 0.0)
+    (cmd, p), = intent_commands(sv.Intent.HOLD_MODE, "ardupilot", armed=True,
+                                takeoff_alt_m=None, home_amsl_m=None, hold_mode="BRAKE")
+    assert (cmd, p[1]) == (176, 17.0)
+    assert takeoff_steps("ardupilot")[0] is sv.Intent.CONTROL_MODE
+    msgs, cmds = stream_requests("ardupilot", 50.0)
+    assert {m.req_stream_id for m in msgs} == {1, 2, 6, 10} and all(m.start_stop for m in msgs)
+    assert {c[1][0] for c in cmds} == {30.0, 32.0, 83.0, 245.0}
+    assert stream_requests("px4", 50.0)[0] == []
+
+
+def test_urls():
+    assert str(parse_url("udpin:0.0.0.0:14540")) == "udpin:0.0.0.0:14540"
+    assert str(parse_url("tcp://127.0.0.1:5760")) == "tcp:127.0.0.1:5760"
+    for bad in ("serial:/dev/ttyACM0", "udpin:127.0.0.1", "tcp:h:99999", "udpin:h:x"):
+        with pytest.raises(ValueError):
+            parse_url(bad)
+
+
+@pytest.mark.parametrize("name", mi.BUILTINS)
+def test_mission_matches_sitl_scenario(name):
+    from sitl import loop, scenario
+    m, s = mi.load(name), scenario.load(name)
+    for t in np.linspace(0.0, 1.1 * s.duration_s, 301):
+        np.testing.assert_allclose(m.quad_row(t), loop.mission_row(s, t), atol=1e-12)
+    assert (m.duration_s, m.trigger, m.switch_times_s) == (
+        s.duration_s, s.roles.trigger, s.roles.switch_times_s)
+
+
+def test_core_overrides_like_the_loop():
+    from companion.core import core as cc
+    from companion.core.params import WorldParams
+    from sitl import loop
+    over = {"admittance.mass_kg": 5.0, "noise.position_m": 0.02, "quad.mass_kg": 1.2,
+            "core.variant": "without_velocity_estimation"}
+    _, want = loop.apply_overrides(WorldParams(), cc.CoreParams(), over)
+    assert mi.apply_core_overrides(cc.CoreParams(), over) == want
+    with pytest.raises(mi.MissionError):
+        mi.apply_core_overrides(cc.CoreParams(), {"admittance.nope": 1.0})
