@@ -238,12 +238,18 @@ def test_killing_the_mavlink_side_stops_the_rover_within_half_a_second(tmp_path)
     hold = float(m.group(2)) - t_kill
     print(f"\nMAVLink killed: HOLD after {1e3 * hold:.0f} ms ({m.group(1)}), first zero cmd_vel "
           f"after {1e3 * react:.0f} ms")
-    assert 0.5 <= hold <= 0.5 + TICK_S + 0.03   # 30 ms: loopback delivery and scheduling
+    # The watchdog counts from the last telemetry *received*, which can precede the kill by a
+    # few ticks (measured: up to 33 ms); the lower bound only shows it was this watchdog.
+    # 30 ms on top of 0.5 s + one tick: loopback delivery and scheduling on 2 loaded cores.
+    assert 0.4 <= hold <= 0.5 + TICK_S + 0.03
     assert react <= 0.5 + TICK_S + 0.03
 
 
 @pytest.mark.timeout(90)
-def test_killing_the_rover_node_holds_the_quad_within_a_second(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGSTOP], ids=["SIGKILL", "SIGSTOP"])
+def test_killing_the_rover_node_holds_the_quad_within_a_second(tmp_path, sig):
+    """SIGKILL: the OS closes the socket, the liveliness token goes at once. SIGSTOP (a frozen
+    rover, a radio out of range): no FIN, so odometry age (1 s) or the 1 s Zenoh lease."""
     serve, rover, comp, _, _ = _kill_setup(tmp_path)
     clog, tlog = tmp_path / "companion.log", tmp_path / "companion.tlog"
     with process(serve, tmp_path / "serve.log") as sp, \
@@ -253,11 +259,14 @@ def test_killing_the_rover_node_holds_the_quad_within_a_second(tmp_path):
             wait_log(clog, r"to=ACTIVE", 60, cp)
             time.sleep(2.0)
             t_kill, t_kill_wall = time.monotonic(), time.time()
-            os.kill(rp.pid, signal.SIGKILL)
-            rp.wait(5)
-            m = wait_log(clog, r"to=HOLD cause=ROVER_LINK_LOST reason='([^']*)' "
-                         r"t_wall=([\d.]+)", 5, cp)
-            time.sleep(0.5)
+            os.kill(rp.pid, sig)
+            try:
+                m = wait_log(clog, r"to=HOLD cause=ROVER_LINK_LOST reason='([^']*)' "
+                             r"t_wall=([\d.]+)", 5, cp)
+                time.sleep(0.5)
+            finally:
+                if sig == signal.SIGSTOP:
+                    os.kill(rp.pid, signal.SIGCONT)
             assert sp.poll() is None and cp.poll() is None
     hold = float(m.group(2)) - t_kill
     rows = read_tlog(tlog)
@@ -267,7 +276,7 @@ def test_killing_the_rover_node_holds_the_quad_within_a_second(tmp_path):
     hb = [t for t, c, msg in rows if c == 1 and t >= t_kill_wall
           and msg.get_type() == "HEARTBEAT" and msg.custom_mode == HOLD["px4"]]
     assert cmd and hb
-    print(f"\nrover killed: HOLD after {1e3 * hold:.0f} ms ({m.group(1)}); AUTO.LOITER "
+    print(f"\nrover {sig.name}: HOLD after {1e3 * hold:.0f} ms ({m.group(1)}); AUTO.LOITER "
           f"command after {1e3 * (cmd[0] - t_kill_wall):.0f} ms, in HEARTBEAT after "
           f"{1e3 * (hb[0] - t_kill_wall):.0f} ms")
     assert hold <= 1.0 + TICK_S
