@@ -309,6 +309,8 @@ class FlightModes:
                                else f"PreArm: {reason}")
             self.armed, self._armed_s, self._touchdown_s = True, now, None
             self._hold_on_ground(vs)
+            if not self._px4:   # ArduCopter's AP_Arming text, as the real log has it
+                self._notice(SEV_INFO, "Arming motors")
             return Outcome(Result.ACCEPTED)
         if kind == "disarm":
             if not self.armed:
@@ -574,7 +576,7 @@ class FlightModes:
                 if delay > 0 and now >= self._armed_s + delay:
                     self._disarm(vs)
                     self._notice(SEV_INFO, "Disarmed by auto preflight disarming"
-                                 if self._px4 else "Disarming motors (auto disarm)")
+                                 if self._px4 else "Disarming motors")
 
     def _offboard_lost(self, now: float, vs: VehicleView) -> None:
         act = COM_OBL_RC_ACT.get(int(self._p("COM_OBL_RC_ACT")), "rc")

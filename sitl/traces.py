@@ -1,0 +1,824 @@
+"""Trace files, the lockstep harnesses that record and replay them, and the golden scripts.
+
+The pure half (record types, merging, the field-by-field comparison) is
+:mod:`protocols.traces`; this module reads files (``.tlog`` with
+:class:`protocols.mavlink.tlog.TlogReader`, rosbag2 MCAP with rosbags' ``Reader``) and drives
+the SITL's sans-I/O pieces on a **manual clock**:
+
+- :class:`SitlHarness`: the world (:class:`sitl.host.WorldHost`) and the autopilot emulation
+  (:class:`sitl.mavlink_autopilot.MavlinkAutopilot`) in exactly the order of
+  :class:`sitl.mavlink_serve.Server` (observe, autopilot tick and streams, then every frame
+  received during the tick with ``now`` = the tick's time, then the physics advance), with
+  frames stamped by simulated time (``epoch + t``) instead of the wall clock;
+- :class:`RoverHarness`: the same world and :class:`sitl.rover_node.RoverCore`;
+- :class:`CompanionReplica`: the companion side rebuilt from the pure control core
+  (:class:`companion.core.core.CompanionCore`) and the companion's telemetry decoder
+  (:class:`companion.mavlink_state.TelemetryCache`), sending SET_POSITION_TARGET_LOCAL_NED.
+
+A trace is a ``.tlog`` file or a rosbag2 directory, with an optional sidecar
+``<name>.meta.json`` (:class:`TraceMeta`: personality, seed, tick, epoch, sources, who
+recorded it and how). Replays (:func:`replay`) feed the recorded inbound side of the party
+under test and compare what it produces with the recorded outbound side
+(:func:`protocols.traces.compare`).
+
+Golden traces (``tests/traces/``) are written by :func:`record_golden` from the scripts in
+:data:`GOLDEN`; ``tools/make_golden_traces.py`` is the one command that regenerates them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.core import core as cc
+from companion.core import roles
+from companion.core.params import WorldParams
+from companion.core.telemetry import RoverOdometry
+from companion.mavlink_state import TelemetryCache, enu_setpoint_to_ned, quad_telemetry
+from protocols import ros2
+from protocols import traces as pt
+from protocols.mavlink import modes, setpoints
+from protocols.mavlink.codec import CodecStats, Frame, FrameClassifier
+from protocols.mavlink.tlog import TlogReader, TlogWriter
+from sitl.host import WorldHost
+from sitl.mavlink_autopilot import MavlinkAutopilot, TruthSample, sim_param_values
+from sitl.rover_node import BagRecorder, Outgoing, RoverCore, RoverNodeParams
+
+GOLDEN_EPOCH_US = 1_767_225_600_000_000
+"""2026-01-01T00:00:00Z: the Unix time at simulated t = 0 of every golden trace (fixed, so
+their stamps and SYSTEM_TIME are reproducible)."""
+
+Against = Literal["sitl", "companion"]
+
+
+# --- metadata ------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class TraceMeta:
+    """How a trace was recorded: enough to rebuild the recorder's world for a replay."""
+
+    kind: Literal["mavlink", "rover"] = "mavlink"
+    personality: Literal["px4", "ardupilot"] = "px4"
+    seed: int = 0
+    tick_s: float = 0.02
+    epoch_us: int = GOLDEN_EPOCH_US
+    """Unix time [µs] at simulated t = 0."""
+    quad_start: tuple[float, float] = (0.0, 0.0)
+    rover_start: tuple[float, float, float] = (-1.0, 0.0, 0.0)
+    truth_rate_hz: float = 0.0
+    autopilot_source: tuple[int, int] = (1, 1)
+    companion_source: tuple[int, int] = (1, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
+    setpoint_window_s: tuple[float, float] = (0.0, 0.0)
+    """[start, end) of simulated time in which the companion sends setpoints."""
+    mission_alt_m: float = 3.0
+    """The quad's altitude reference above home during the setpoint window [m]."""
+    odom_rate_hz: float = 50.0
+    range_rate_hz: float = 10.0
+    duration_s: float = 0.0
+    recorded_by: str = ""
+    """The command that wrote the trace."""
+    notes: str = ""
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True) + "\n"
+
+    @classmethod
+    def from_json(cls, text: str) -> TraceMeta:
+        raw: dict[str, Any] = json.loads(text)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(raw) - names
+        if unknown:
+            raise ValueError(f"unknown trace metadata keys {sorted(unknown)}")
+        vals: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
+                                for k, v in raw.items()}
+        return cls(**vals)
+
+    @property
+    def epoch_ns(self) -> int:
+        return self.epoch_us * 1000
+
+
+def meta_path(trace: Path) -> Path:
+    """The sidecar of ``x.tlog`` or of the bag directory ``x/``: ``x.meta.json``."""
+    return trace.parent / f"{trace.stem if trace.is_file() else trace.name}.meta.json"
+
+
+# --- reading -------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Trace:
+    path: Path
+    records: list[pt.TraceRecord]
+    """All recordings merged in time (:func:`protocols.traces.merge`)."""
+    meta: TraceMeta | None
+    tlog_stats: CodecStats | None = None
+
+
+def read_tlog(path: Path, dialect: Any = None) -> tuple[list[pt.TraceRecord], CodecStats]:
+    reader = TlogReader(dialect=dialect)
+    entries = reader.read_all(Path(path).read_bytes())
+    return pt.mavlink_records(entries), reader.stats
+
+
+def read_bag(path: Path) -> list[pt.TraceRecord]:
+    """A rosbag2 directory (MCAP or sqlite3) with rosbags' Reader, in the reader's order."""
+    from rosbags.rosbag2 import Reader
+
+    with Reader(Path(path)) as reader:
+        return pt.ros_records((c.topic, c.msgtype, t, raw) for c, t, raw in reader.messages())
+
+
+def load_trace(path: str | Path) -> Trace:
+    """A ``.tlog``, a rosbag2 directory, or a directory of several (merged in time)."""
+    p = Path(path)
+    mp = meta_path(p)
+    meta = TraceMeta.from_json(mp.read_text()) if mp.is_file() else None
+    if p.is_file():
+        recs, stats = read_tlog(p)
+        return Trace(p, recs, meta, stats)
+    if (p / "metadata.yaml").is_file():
+        return Trace(p, read_bag(p), meta)
+    if p.is_dir():
+        streams: list[list[pt.TraceRecord]] = []
+        dir_stats: CodecStats | None = None
+        for sub in sorted(p.iterdir()):
+            if sub.suffix == ".tlog":
+                sub_recs, dir_stats = read_tlog(sub)
+                streams.append(sub_recs)
+            elif (sub / "metadata.yaml").is_file():
+                streams.append(read_bag(sub))
+        if streams:
+            return Trace(p, pt.merge(*streams), meta, dir_stats)
+    raise FileNotFoundError(f"{p}: not a .tlog, a rosbag2 directory or a directory of them")
+
+
+def guess_meta(records: Sequence[pt.TraceRecord]) -> TraceMeta:
+    """Metadata for a trace without a sidecar (e.g. a real autopilot's log): the autopilot is
+    the source of the first HEARTBEAT that names one; time 0 is the first record."""
+    for r in records:
+        if isinstance(r.item, Frame) and r.kind == "HEARTBEAT" and r.source is not None:
+            ap = modes.detect_autopilot(r.item.msg)
+            if ap is not None:
+                t0 = next(x.t_ns for x in records if x.t_ns >= 0)
+                return TraceMeta(personality=ap, autopilot_source=r.source,
+                                 epoch_us=t0 // 1000, notes="guessed from the records")
+    if records and all(r.channel != pt.MAVLINK for r in records):
+        t0 = records[0].t_ns
+        return TraceMeta(kind="rover", epoch_us=t0 // 1000, notes="guessed")
+    raise ValueError("no autopilot HEARTBEAT in the trace and no .meta.json beside it")
+
+
+# --- the harnesses -------------------------------------------------------------------------
+
+def _world(meta: TraceMeta) -> tuple[WorldParams, WorldHost]:
+    """The world as ``skyleash-sitl serve`` builds it (default parameters)."""
+    wp = WorldParams()
+    host = WorldHost(wp, np.array([*meta.quad_start, 0.0]), np.array(meta.rover_start),
+                     seed=meta.seed)
+    host.ground_contact = True
+    host.set_motors(False)
+    return wp, host
+
+
+class SitlHarness:
+    """World + emulated autopilot on a manual clock, in :class:`sitl.mavlink_serve.Server`'s
+    order (module docstring). Frames are encoded by one codec from the autopilot's ids."""
+
+    def __init__(self, meta: TraceMeta) -> None:
+        self.meta = meta
+        wp, self.host = _world(meta)
+        g = float(np.asarray(wp.quad.gravity_m_s2).reshape(-1)[0])
+        sysid, compid = meta.autopilot_source
+        self.ap = MavlinkAutopilot(meta.personality, sysid=sysid, compid=compid,
+                                   sim_values=sim_param_values(wp),
+                                   unix_epoch_s=meta.epoch_us / 1e6,
+                                   truth_rate_hz=meta.truth_rate_hz, tick_dt_s=meta.tick_s,
+                                   gravity_m_s2=g)
+        from protocols.mavlink.codec import Codec
+        self.codec = Codec(sysid, compid)
+        self.t_s = 0.0
+        self._observe()   # Server.run observes once before its first tick
+
+    @property
+    def t_ns(self) -> int:
+        """Unix time of the current tick [ns], at the tlog's µs resolution."""
+        return (self.meta.epoch_us + round(self.t_s * 1e6)) * 1000
+
+    def _observe(self) -> None:
+        tel, _ = self.host.telemetry()
+        tr = self.host.truth()
+        self.ap.observe(self.t_s, tel, TruthSample(tr.tether_force_on_quad_n,
+                                                   tr.tether_length_m, tr.rover_pose))
+
+    def _encode(self, msgs: Sequence[Any]) -> list[bytes]:
+        return [self.codec.encode(m) for m in msgs]
+
+    def tick_out(self) -> list[bytes]:
+        """Observe, run the autopilot's tick, return the stream frames (Server._tick_out)."""
+        self._observe()
+        res, msgs = self.ap.tick(self.t_s)
+        self.host.setpoint = res.setpoint
+        self.host.set_motors(res.motors_on)
+        return self._encode(msgs)
+
+    def receive(self, frame: Frame) -> list[bytes]:
+        """One frame received during the current tick; the replies."""
+        return self._encode(self.ap.receive(frame.msg, self.t_s,
+                                            (frame.header.sysid, frame.header.compid)))
+
+    def advance(self) -> None:
+        self.host.advance(self.meta.tick_s)
+        self.t_s = self.host.t_s
+
+
+class RoverHarness:
+    """World + :class:`RoverCore` on a manual clock (the rover node's tick, minus Zenoh)."""
+
+    def __init__(self, meta: TraceMeta) -> None:
+        self.meta = meta
+        wp, self.host = _world(meta)
+        self.params = RoverNodeParams(clock_origin_ns=meta.epoch_ns,
+                                      odom_rate_hz=meta.odom_rate_hz,
+                                      range_rate_hz=meta.range_rate_hz)
+        self.core = RoverCore(self.host, self.params, rover_params=wp.rover)
+        self.t_s = 0.0
+
+    @property
+    def t_ns(self) -> int:
+        return self.core.stamp_ns(self.t_s)
+
+    @property
+    def cmd_vel_topic(self) -> str:
+        return self.params.ros_topic(self.params.topics.cmd_vel)
+
+    def tick(self, cmd_vel_payloads: Sequence[bytes]) -> list[Outgoing]:
+        for p in cmd_vel_payloads:
+            self.core.ingest_cmd_vel(p, None, self.t_s)
+        return self.core.tick(self.t_s)
+
+    def advance(self) -> None:
+        self.host.advance(self.meta.tick_s)
+        self.t_s = self.host.t_s
+
+
+def encode_setpoint(sp_enu: Any, time_boot_ms: int, autopilot: modes.AutopilotName,
+                    target: tuple[int, int]) -> Any:
+    """The companion's SET_POSITION_TARGET_LOCAL_NED for a core setpoint row (ENU): position
+    and yaw (the velocity feedforward is off by default, CoreParams.quad_velocity_feedforward).
+
+    HOOK(companion-process): ``companion/mavlink_link.py`` (MavlinkLink.send_setpoint) is being
+    written; once it has landed, build the message with its encoder here so that the golden
+    traces pin the process's own wire output, not this stand-in. Until then this is the same
+    path it is expected to take: :func:`companion.mavlink_state.enu_setpoint_to_ned` and
+    :func:`protocols.mavlink.setpoints.position_target_local_ned`.
+    """
+    pos, _vel, yaw = enu_setpoint_to_ned(sp_enu)
+    return setpoints.position_target_local_ned(time_boot_ms, pos, None, yaw,
+                                               target_system=target[0],
+                                               target_component=target[1],
+                                               autopilot=autopilot)
+
+
+class CompanionReplica:
+    """The companion's MAVLink side for the quad, on a manual clock: telemetry in through the
+    companion's decoder, one core step per tick, a setpoint out while the window is open.
+
+    The rover is parked at ``meta.rover_start`` (the quad-only traces carry no rover
+    odometry); the rover leads, so the quad follows through the ESO and admittance.
+    """
+
+    PRODUCES = frozenset({"SET_POSITION_TARGET_LOCAL_NED"})
+
+    def __init__(self, meta: TraceMeta) -> None:
+        from protocols.mavlink.codec import Codec
+        self.meta = meta
+        self.cache = TelemetryCache(target_system=meta.autopilot_source[0],
+                                    autopilot=meta.personality)
+        self.core = cc.CompanionCore(cc.CoreParams(control_dt_s=meta.tick_s))
+        self.codec = Codec(*meta.companion_source)
+        x, y, yaw = meta.rover_start
+        self._rover = RoverOdometry(pos_m=np.array([[x, y]]), yaw_rad=np.array([yaw]),
+                                    speed_m_s=np.zeros(1))
+        self.steps = 0
+
+    def receive(self, frame: Frame, now_s: float) -> None:
+        self.cache.receive(frame.msg, frame.header.sysid, frame.header.compid, now_s)
+
+    def tick(self, now_s: float) -> list[bytes]:
+        t0, t1 = self.meta.setpoint_window_s
+        c = self.cache
+        if not (t0 - 1e-9 <= now_s < t1 - 1e-9) or c.attitude is None \
+                or c.local_position is None or c.thrust is None:
+            return []
+        qx, qy = self.meta.quad_start
+        tel = quad_telemetry(c.attitude, c.local_position, c.thrust.value, (qx, qy, 0.0))
+        mission = np.array([[qx, qy, self.meta.mission_alt_m, 0.0, 0.0, 0.0, 0.0]])
+        inp = cc.CoreInputs(quad=tel, rover=self._rover,
+                            role=np.array([roles.ROVER_LEADS]), quad_mission=mission)
+        out = self.core.step(inp, now_s)
+        self.steps += 1
+        sp = out.quad_setpoint[0] - np.array([qx, qy, 0.0, 0.0, 0.0, 0.0, 0.0])
+        msg = encode_setpoint(sp, c.attitude.time_boot_ms, self.meta.personality,
+                              self.meta.autopilot_source)
+        return [self.codec.encode(msg)]
+
+
+# --- golden scripts ------------------------------------------------------------------------
+
+NAN = math.nan
+_REAL32, _INT32 = mavlink.MAV_PARAM_TYPE_REAL32, mavlink.MAV_PARAM_TYPE_INT32
+
+
+def _cmd(command: int, *p: float, pad: float = 0.0) -> tuple[str, int, tuple[float, ...]]:
+    return ("command", command, tuple(p) + (pad,) * (7 - len(p)))
+
+
+def _interval(msg_id: int, interval_us: float) -> tuple[str, int, tuple[float, ...]]:
+    return _cmd(511, float(msg_id), interval_us)
+
+
+_PX4_STREAMS = [  # (msg id, interval µs; -1 = off): keep the per-tick ones, thin the rest
+    (31, -1), (331, -1), (105, -1), (74, -1), (24, -1), (32, 20000), (30, 20000),
+    (83, 100000), (33, 1e6), (1, 1e6), (85, 500000), (245, 500000),
+]
+_AP_STREAMS = [(30, 20000), (32, 20000), (83, 100000), (1, 1e6), (33, 1e6), (85, 500000)]
+
+GOLDEN: Mapping[str, tuple[TraceMeta, list[tuple[float, Any]]]] = {
+    "px4_takeoff_offboard_land": (
+        TraceMeta(personality="px4", seed=0, setpoint_window_s=(3.0, 6.0), mission_alt_m=3.0,
+                  duration_s=9.5,
+                  notes="PX4 personality: stream rates, PARAM_SET, arm, NAV_TAKEOFF "
+                        "(MIS_TAKEOFF_ALT), setpoints from the companion core, OFFBOARD, "
+                        "NAV_LAND, auto-disarm on the ground"),
+        [*[(0.02 * (i + 1), _interval(m, us)) for i, (m, us) in enumerate(_PX4_STREAMS)],
+         (0.30, ("param", b"COM_DISARM_LAND", 0.5, _REAL32)),
+         (0.32, ("param", b"MPC_LAND_SPEED", 1.5, _REAL32)),
+         (0.40, _cmd(400, 1.0)),
+         (0.60, _cmd(22, pad=NAN)),
+         (3.20, _cmd(176, 1.0, 6.0, 0.0)),
+         (6.00, _cmd(21, pad=NAN))]),
+    "ardupilot_guided_takeoff_land": (
+        TraceMeta(personality="ardupilot", seed=0, setpoint_window_s=(3.0, 6.0),
+                  mission_alt_m=3.0, duration_s=9.0,
+                  notes="ArduCopter personality: SET_MESSAGE_INTERVAL, PARAM_SET, SET_MODE "
+                        "GUIDED (ACK command 11), arm, NAV_TAKEOFF 2.5 m, setpoints from the "
+                        "companion core in GUIDED, DO_SET_MODE LAND, disarm on touchdown"),
+        [*[(0.02 * (i + 1), _interval(m, us)) for i, (m, us) in enumerate(_AP_STREAMS)],
+         (0.30, ("param", b"LAND_SPEED", 150.0, _INT32)),
+         (0.34, ("set_mode", 4)),
+         (0.50, _cmd(400, 1.0)),
+         (0.70, _cmd(22, 0, 0, 0, 0, 0, 0, 2.5)),
+         (6.00, _cmd(176, 1.0, 9.0))]),
+    "rover_cmd_vel_odom": (
+        TraceMeta(kind="rover", seed=0, odom_rate_hz=20.0, range_rate_hz=5.0, duration_s=2.5,
+                  notes="rover: geometry_msgs/Twist cmd_vel at 10 Hz for 1.4 s (0.5 m/s, "
+                        "0.3 rad/s), then silence: odom at 20 Hz, obstacle_range at 5 Hz, "
+                        "cmd_vel_out every tick; the wheels stop 0.5 s after the last command"),
+        [(round(0.1 * k, 9), ("cmd_vel", 0.5, 0.3)) for k in range(1, 15)]),
+}
+"""name -> (metadata, script): the scripted peer of each golden trace; script items are
+``(t_s, action)``, executed at the first tick at or after ``t_s``."""
+
+
+def _script_msgs(mav: Any, action: Any, target: tuple[int, int]) -> list[Any]:
+    what = action[0]
+    if what == "command":
+        _, command, p = action
+        return [mav.command_long_encode(target[0], target[1], command, 0, *p)]
+    if what == "param":
+        _, name, value, ptype = action
+        return [mav.param_set_encode(target[0], target[1], name, value, ptype)]
+    if what == "set_mode":
+        return [mav.set_mode_encode(target[0], modes.BaseMode.CUSTOM_MODE_ENABLED, action[1])]
+    raise ValueError(f"unknown script action {action!r}")
+
+
+def record_golden(name: str) -> tuple[TraceMeta, bytes | list[Outgoing]]:
+    """Run golden script ``name``: tlog bytes for the MAVLink traces, the rover's samples for
+    the rover trace. Same code, same seed ⇒ same bytes."""
+    meta, script = GOLDEN[name]
+    meta = dataclasses.replace(meta, recorded_by=f"python tools/make_golden_traces.py {name}")
+    if meta.kind == "rover":
+        return meta, _record_rover(meta, script)
+    return meta, _record_mavlink(meta, script)
+
+
+def _record_mavlink(meta: TraceMeta, script: list[tuple[float, Any]]) -> bytes:
+    import io
+
+    sink = io.BytesIO()
+    tlog = TlogWriter(sink)
+    h = SitlHarness(meta)
+    comp = CompanionReplica(meta)
+    cls = FrameClassifier()
+    pending = sorted(script, key=lambda a: a[0])
+    n_ticks = round(meta.duration_s / meta.tick_s)
+    hb_due = 0.0
+    for k in range(n_ticks + 1):
+        t = h.t_s
+        t_us = h.t_ns // 1000
+
+        def out(raws: list[bytes], t_us: int = t_us, t: float = t) -> None:
+            for raw in raws:
+                tlog.write(t_us, raw)
+                fr = cls.decode_frame(raw)
+                assert isinstance(fr, Frame)
+                comp.receive(fr, t)
+
+        def send(raws: list[bytes], t_us: int = t_us) -> None:
+            for raw in raws:
+                tlog.write(t_us, raw)
+                fr = cls.decode_frame(raw)
+                assert isinstance(fr, Frame)
+                out(h.receive(fr))
+
+        out(h.tick_out())
+        msgs: list[Any] = []
+        if t >= hb_due - 1e-9:
+            msgs.append(comp.codec.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                        mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                        mavlink.MAV_STATE_ACTIVE))
+            hb_due += 1.0
+        while pending and pending[0][0] <= t + 1e-9:
+            msgs += _script_msgs(comp.codec.mav, pending.pop(0)[1], meta.autopilot_source)
+        for m in msgs:
+            send([comp.codec.encode(m)])
+        send(comp.tick(t))
+        if k < n_ticks:
+            h.advance()
+    return sink.getvalue()
+
+
+def _record_rover(meta: TraceMeta, script: list[tuple[float, Any]]) -> list[Outgoing]:
+    h = RoverHarness(meta)
+    pending = sorted(script, key=lambda a: a[0])
+    samples: list[Outgoing] = []
+    for k in range(round(meta.duration_s / meta.tick_s) + 1):
+        cmds = []
+        while pending and pending[0][0] <= h.t_s + 1e-9:
+            _, (_, v, w) = pending.pop(0)
+            cmds.append(ros2.encode_twist(ros2.TwistCmd.planar(v, w)))
+        samples += h.tick(cmds)
+        if k < round(meta.duration_s / meta.tick_s):
+            h.advance()
+    return samples
+
+
+def write_golden(name: str, directory: Path) -> Path:
+    """Record golden trace ``name`` into ``directory`` (replacing it); returns its path."""
+    import shutil
+
+    meta, data = record_golden(name)
+    directory.mkdir(parents=True, exist_ok=True)
+    if isinstance(data, bytes):
+        path = directory / f"{name}.tlog"
+        path.write_bytes(data)
+    else:
+        path = directory / name
+        if path.exists():
+            shutil.rmtree(path)
+        rec = BagRecorder(path)
+        rec.open()
+        try:
+            for o in data:
+                rec.write(o)
+        finally:
+            rec.close()
+    (directory / f"{name}.meta.json").write_text(meta.to_json())
+    return path
+
+
+# --- replay --------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class ReplayResult:
+    diff: pt.TraceDiff
+    against: Against
+    produced: list[pt.Observed]
+    expected: list[pt.Observed]
+    skipped: Counter[str]
+    """Recorded outbound messages the replayed side does not produce (not compared)."""
+    inbound: int
+    """Inbound messages fed."""
+
+    def report(self, max_lines: int = 20) -> str:
+        head = f"replay against {self.against}: fed {self.inbound} inbound message(s)"
+        if self.skipped:
+            head += ("; not compared (not produced by the replayed side): "
+                     + ", ".join(f"{k}×{n}" for k, n in sorted(self.skipped.items())))
+        return head + "\n" + self.diff.report(max_lines)
+
+
+def _decode_ros(typename: str, cdr: bytes) -> dict[str, Any]:
+    dec: Mapping[str, Callable[[bytes], Any]] = {
+        ros2.ODOMETRY: ros2.decode_odometry, ros2.RANGE: ros2.decode_range,
+        ros2.TWIST: ros2.decode_twist, ros2.TWIST_STAMPED: ros2.decode_twist_stamped}
+    fn = dec.get(typename)
+    if fn is None:
+        return {}
+    out: dict[str, Any] = {}
+
+    def flat(prefix: str, v: Any) -> None:
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            for f in dataclasses.fields(v):
+                flat(f"{prefix}{f.name}.", getattr(v, f.name))
+        else:
+            out[prefix[:-1]] = v
+    flat("", fn(cdr))
+    return out
+
+
+def _frames_of(raws: Sequence[bytes], t_ns: int, cls: FrameClassifier) -> list[pt.Observed]:
+    out = []
+    for raw in raws:
+        fr = cls.decode_frame(raw)
+        assert isinstance(fr, Frame), "the SITL encoded an undecodable frame"
+        out.append(pt.observe_frame(t_ns, fr))
+    return out
+
+
+def replay_sitl(records: Sequence[pt.TraceRecord], meta: TraceMeta
+                ) -> tuple[list[pt.Observed], list[pt.Observed], int, SitlHarness]:
+    """Feed every frame not from the autopilot into a fresh SITL (frames stamped before the
+    next tick are received during the current one, as the serve loop does); return
+    (recorded autopilot frames, produced frames, inbound count, the harness)."""
+    h = SitlHarness(meta)
+    cls = FrameClassifier()
+    src = meta.autopilot_source
+    frames = [r for r in records if r.is_frame]
+    inbound = [r for r in frames if r.source != src]
+    expected = [pt.observe_record(r) for r in frames if r.source == src]
+    end_ns = max((r.t_ns for r in frames), default=meta.epoch_ns)
+    tick_ns = round(meta.tick_s * 1e9)
+    produced: list[pt.Observed] = []
+    i = 0
+    while True:
+        t_ns = h.t_ns
+        produced += _frames_of(h.tick_out(), t_ns, cls)
+        while i < len(inbound) and inbound[i].t_ns < t_ns + tick_ns:
+            item = inbound[i].item
+            assert isinstance(item, Frame)
+            produced += _frames_of(h.receive(item), t_ns, cls)
+            i += 1
+        if t_ns >= end_ns and i >= len(inbound):
+            break
+        h.advance()
+    return expected, produced, len(inbound), h
+
+
+def replay(trace: Trace, against: Against = "sitl", *, float_tol: float = 0.0,
+           meta: TraceMeta | None = None) -> ReplayResult:
+    """Replay ``trace`` against the SITL or the companion and compare (module docstring)."""
+    meta = meta or trace.meta or guess_meta(trace.records)
+    skipped: Counter[str] = Counter()
+    if meta.kind == "rover":
+        if against != "sitl":
+            raise ValueError("a rover trace replays against the SITL rover only (the "
+                             "companion's rover side is in companion/rover_link.py, not "
+                             "replayable yet)")
+        expected, produced, n_in = _replay_rover(trace.records, meta)
+        diff = pt.compare(expected, produced, float_tol=float_tol)
+        return ReplayResult(diff, against, produced, expected, skipped, n_in)
+    if against == "sitl":
+        expected, produced, n_in, _ = replay_sitl(trace.records, meta)
+    else:
+        expected, produced, n_in, skipped = _replay_companion(trace.records, meta)
+    diff = pt.compare(expected, produced, float_tol=float_tol)
+    return ReplayResult(diff, against, produced, expected, skipped, n_in)
+
+
+def _replay_companion(records: Sequence[pt.TraceRecord], meta: TraceMeta
+                      ) -> tuple[list[pt.Observed], list[pt.Observed], int, Counter[str]]:
+    rep = CompanionReplica(meta)
+    cls = FrameClassifier()
+    frames = [r for r in records if r.is_frame]
+    inbound = [r for r in frames if r.source == meta.autopilot_source]
+    ours = [r for r in frames if r.source == meta.companion_source]
+    expected = [pt.observe_record(r) for r in ours if r.kind in rep.PRODUCES]
+    skipped = Counter(r.kind for r in ours if r.kind not in rep.PRODUCES)
+    end_ns = max((r.t_ns for r in frames), default=meta.epoch_ns)
+    tick_ns = round(meta.tick_s * 1e9)
+    # What the replica does not produce (heartbeats, the scripted commands: the companion
+    # process's supervisor) is re-sent as recorded, so the sequence numbers stay in step.
+    scripted = [r for r in ours if r.kind not in rep.PRODUCES]
+    produced: list[pt.Observed] = []
+    i, j, k = 0, 0, 0
+    while True:
+        t_ns = meta.epoch_ns + k * tick_ns
+        t_s = k * meta.tick_s
+        while i < len(inbound) and inbound[i].t_ns < t_ns + tick_ns:
+            item = inbound[i].item
+            assert isinstance(item, Frame)
+            rep.receive(item, t_s)
+            i += 1
+        while j < len(scripted) and scripted[j].t_ns < t_ns + tick_ns:
+            item = scripted[j].item
+            assert isinstance(item, Frame)
+            rep.codec.encode(item.msg)
+            j += 1
+        produced += _frames_of(rep.tick(t_s), t_ns, cls)
+        if t_ns >= end_ns:
+            break
+        k += 1
+    return expected, produced, len(inbound), skipped
+
+
+def _replay_rover(records: Sequence[pt.TraceRecord], meta: TraceMeta
+                  ) -> tuple[list[pt.Observed], list[pt.Observed], int]:
+    h = RoverHarness(meta)
+    topic = h.cmd_vel_topic
+    inbound = [r for r in records if r.channel == topic]
+    end_ns = max((r.t_ns for r in records), default=meta.epoch_ns)
+    tick_ns = round(meta.tick_s * 1e9)
+    produced: list[pt.Observed] = []
+    i = 0
+    while True:
+        t_ns = h.t_ns
+        cmds = []
+        while i < len(inbound) and inbound[i].t_ns < t_ns + tick_ns:
+            cmds.append(inbound[i].payload)
+            i += 1
+        for o in h.tick(cmds):
+            produced.append(pt.observe_record(
+                pt.TraceRecord(o.stamp_ns, o.ros_name, o.typename, o.payload), _decode_ros))
+        if t_ns >= end_ns and i >= len(inbound):
+            break
+        h.advance()
+    # Accepted cmd_vel samples are part of the recorded bag too (BagRecorder), so the whole
+    # bag is the expected side; within one stamp the reader's topic order is not the
+    # writer's, so both sides are put in (stamp, topic) order.
+    expected = [pt.observe_record(r, _decode_ros) for r in records]
+    def key(o: pt.Observed) -> tuple[int, str]:
+        return (o.t_ns, o.kind)
+    return sorted(expected, key=key), sorted(produced, key=key), len(inbound)
+
+
+# --- conformance against a real ArduCopter log -----------------------------------------------
+
+REAL_GCS_SYSID = 255
+"""The ground side of ``ardupilot_copter_sitl_guided_arm.tlog`` (SOURCES.md): MAVProxy and a
+pymavlink script, sysid 255 (compids 0, 190, 230)."""
+
+KNOWN_DIFFERENCES: Mapping[str, str] = {
+    "vehicle message types": "The SITL sends the common-dialect messages a companion uses "
+    "(§2.6/§3.5 subset); ArduPilot's own (AHRS*, SIMSTATE, HWSTATUS, MEMINFO, EKF_STATUS_REPORT, "
+    "…) and sensor detail (RAW_IMU, SCALED_*, RC_CHANNELS, SERVO_OUTPUT_RAW, …) are not "
+    "emulated. No client we test needs them.",
+    "HEARTBEAT system_status changes": "The real vehicle reports ACTIVE(4) for ~2 s while it "
+    "boots, then STANDBY(3); the SITL is ready at t = 0 and starts in STANDBY.",
+    "MISSION_REQUEST_LIST → MISSION_COUNT": "No mission protocol in the SITL (silently "
+    "ignored); MAVProxy retries and carries on. Bigger than a one-line fix: listed in "
+    "docs/traces.md as left to do.",
+    "FILE_TRANSFER_PROTOCOL replies": "No MAVLink FTP in the SITL; MAVProxy falls back to "
+    "PARAM_REQUEST_LIST, which the SITL answers. Not a one-line fix: listed.",
+    "PARAM_REQUEST_LIST → PARAM_VALUE count": "The SITL has its ~20 parameters, ArduPilot ~1300.",
+    "TIMESYNC sent by the vehicle": "ArduPilot initiates TIMESYNC; the SITL only answers one.",
+    "SYS_STATUS PREARM_CHECK (present, healthy) changes": "Real: healthy in STABILIZE at "
+    "6.4 s, unhealthy again after the switch to GUIDED (7.4 s: 'PreArm: GPS: waiting for "
+    "home'), healthy once the EKF uses GPS (42.4 s). The SITL's position estimate exists "
+    "from t = 0, so it is armable in GUIDED at once.",
+}
+"""Aspects where the SITL is known to differ from the real log, with the reason. A difference
+not listed here fails ``tests/test_traces.py``."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ConformanceRow:
+    aspect: str
+    real: str
+    sitl: str
+
+    @property
+    def same(self) -> bool:
+        return self.real == self.sitl
+
+
+def conformance(trace: Trace, *, until_s: float = 70.0, tick_s: float = 0.02
+                ) -> list[ConformanceRow]:
+    """Drive the SITL's ArduPilot personality with the GCS side (sysid 255) of a real
+    ArduCopter log for its first ``until_s`` seconds and compare what the vehicle (1:1)
+    answered with what the SITL answers."""
+    meta = dataclasses.replace(guess_meta(trace.records), personality="ardupilot",
+                               tick_s=tick_s, truth_rate_hz=0.0)
+    ap = meta.autopilot_source
+    t0 = meta.epoch_ns
+    recs = [r for r in trace.records if r.is_frame and r.source is not None
+            and 0 <= r.t_ns - t0 <= until_s * 1e9
+            and (r.source == ap or r.source[0] == REAL_GCS_SYSID)]
+    real, sitl, _, _ = replay_sitl(recs, meta)
+    return _conformance_rows(real, sitl, t0)
+
+
+def _msgs(obs: Sequence[pt.Observed], kind: str) -> list[tuple[float, dict[str, Any]]]:
+    return [(o.t_ns, dict(o.fields)) for o in obs if o.kind == kind]
+
+
+def _transitions(values: Sequence[Any]) -> list[Any]:
+    out: list[Any] = []
+    for v in values:
+        if not out or out[-1] != v:
+            out.append(v)
+    return out
+
+
+def _side_summary(obs: Sequence[pt.Observed], t0: int) -> dict[str, str]:
+    hb = _msgs(obs, "HEARTBEAT")
+    acks = _msgs(obs, "COMMAND_ACK")
+    texts = [(t, f["text"]) for t, f in _msgs(obs, "STATUSTEXT")]
+    s: dict[str, str] = {}
+    kinds = sorted({o.kind for o in obs})
+    s["vehicle message types"] = ", ".join(kinds)
+    s["COMMAND_ACK (command, result) in order"] = str(
+        [(f["command"], f["result"]) for _, f in acks])
+    s["COMMAND_ACK addressed to the sender"] = str(sorted(
+        {(f["target_system"], f["target_component"]) for _, f in acks}))
+    s["HEARTBEAT (base_mode, custom_mode) changes"] = str(
+        _transitions([(f["base_mode"], f["custom_mode"]) for _, f in hb]))
+    s["HEARTBEAT system_status changes"] = str(_transitions([f["system_status"] for _, f in hb]))
+    s["HEARTBEAT type, autopilot, mavlink_version"] = str(sorted(
+        {(f["type"], f["autopilot"], f["mavlink_version"]) for _, f in hb}))
+    # Latency of the first HEARTBEAT showing GUIDED after the SET_MODE ACK (command 11).
+    set_mode_ack = [t for t, f in acks if f["command"] == 11 and f["result"] == 0]
+    if set_mode_ack:
+        t_hb = [t for t, f in hb if f["custom_mode"] == 4 and t >= set_mode_ack[0]]
+        dt_ms = (t_hb[0] - set_mode_ack[0]) / 1e6 if t_hb else math.inf
+        s["HEARTBEAT with the new mode after the SET_MODE ACK"] = (
+            "within 20 ms" if dt_ms <= 20 else f"{dt_ms:.0f} ms")
+    arm_ack = [t for t, f in acks if f["command"] == 400 and f["result"] == 0]
+    if arm_ack:
+        armed = [t for t, f in hb if t >= arm_ack[0] and f["base_mode"] & 128]
+        disarmed = [t for t, f in hb if armed and t > armed[0] and not f["base_mode"] & 128]
+        s["AUTO-disarm delay after arming [s]"] = (
+            f"{round((disarmed[0] - arm_ack[0]) / 1e9)}" if disarmed else "none")
+        window = [x for t, x in texts if arm_ack[0] <= t]
+        s["STATUSTEXT on arm / auto-disarm"] = str(window[:3])
+    s["MISSION_REQUEST_LIST → MISSION_COUNT"] = str(len(_msgs(obs, "MISSION_COUNT")))
+    s["FILE_TRANSFER_PROTOCOL replies"] = str(len(_msgs(obs, "FILE_TRANSFER_PROTOCOL")))
+    pv = _msgs(obs, "PARAM_VALUE")
+    s["PARAM_REQUEST_LIST → PARAM_VALUE count"] = str(pv[0][1]["param_count"] if pv else 0)
+    s["AUTOPILOT_VERSION on REQUEST_MESSAGE(148)"] = str(len(_msgs(obs, "AUTOPILOT_VERSION")))
+    s["TIMESYNC sent by the vehicle"] = str(len(_msgs(obs, "TIMESYNC")))
+    prearm = 0x10000000
+    s["SYS_STATUS PREARM_CHECK (present, healthy) changes"] = str(_transitions(
+        [(bool(f["onboard_control_sensors_present"] & prearm),
+          bool(f["onboard_control_sensors_health"] & prearm))
+         for _, f in _msgs(obs, "SYS_STATUS")]))
+    return s
+
+
+def _conformance_rows(real: Sequence[pt.Observed], sitl: Sequence[pt.Observed], t0: int
+                      ) -> list[ConformanceRow]:
+    r, s = _side_summary(real, t0), _side_summary(sitl, t0)
+    rows = []
+    for aspect in r:
+        rv, sv = r[aspect], s.get(aspect, "—")
+        if aspect == "vehicle message types":
+            rk, sk = set(rv.split(", ")), set(sv.split(", "))
+            rv = f"{len(rk)} types; not in SITL: {', '.join(sorted(rk - sk))}"
+            sv = f"{len(sk)} types; not in real: {', '.join(sorted(sk - rk)) or '—'}"
+        rows.append(ConformanceRow(aspect, rv, sv))
+    return rows
+
+
+def conformance_markdown(rows: Sequence[ConformanceRow]) -> str:
+    lines = ["| aspect | real ArduCopter 4.3.0-dev SITL | skyleash SITL (ardupilot) | verdict |",
+             "| --- | --- | --- | --- |"]
+    for row in rows:
+        why = KNOWN_DIFFERENCES.get(row.aspect, "")
+        verdict = "same" if row.same else (f"differs: {why}" if why else "DIFFERS (unexplained)")
+        lines.append(f"| {row.aspect} | {row.real} | {row.sitl} | {verdict} |")
+    return "\n".join(lines)
+
+
+__all__ = [
+    "GOLDEN",
+    "GOLDEN_EPOCH_US",
+    "KNOWN_DIFFERENCES",
+    "CompanionReplica",
+    "ConformanceRow",
+    "ReplayResult",
+    "RoverHarness",
+    "SitlHarness",
+    "Trace",
+    "TraceMeta",
+    "conformance",
+    "conformance_markdown",
+    "encode_setpoint",
+    "guess_meta",
+    "load_trace",
+    "meta_path",
+    "read_bag",
+    "read_tlog",
+    "record_golden",
+    "replay",
+    "replay_sitl",
+    "write_golden",
+]
