@@ -1,6 +1,6 @@
 """Scenarios as data: each vehicle's path, obstacles, role triggers, parameters, duration, seed.
 
-A scenario is a TOML file (the built-ins ship in ``sitl/scenarios/``; a user passes a path).
+A scenario is a TOML file (the built-ins ship in ``companion/scenarios/``; a user passes a path).
 Paths are time-parameterised in the world frame (ENU, metres, seconds):
 
 - ``circle``: centre, radius, period, phase; counter-clockwise for a positive period;
@@ -240,7 +240,7 @@ def from_mapping(d: Mapping[str, Any], default_name: str = "scenario") -> Scenar
 def load(name_or_path: str) -> Scenario:
     """A built-in by name (:data:`BUILTINS`) or a TOML file by path."""
     if name_or_path in BUILTINS:
-        text = resources.files("sitl").joinpath(f"scenarios/{name_or_path}.toml").read_text(
+        text = resources.files("companion").joinpath(f"scenarios/{name_or_path}.toml").read_text(
             encoding="utf-8")
         default_name = name_or_path
     else:
@@ -255,6 +255,13 @@ def load(name_or_path: str) -> Scenario:
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{name_or_path}: not valid TOML: {e}") from None
     return from_mapping(data, default_name)
+
+
+def mission_row(sc: Scenario, t_s: float) -> F64:
+    """The quad leader's setpoint row ``(7,)`` at ``t_s``: its path, the scenario's altitude,
+    zero yaw — ENU [x y z vx vy vz yaw]."""
+    pos, vel = sc.quad_path.at(t_s)
+    return np.array([pos[0], pos[1], sc.quad_altitude_m, vel[0], vel[1], 0.0, 0.0])
 
 
 def obstacle_detected(rover_xy_m: F64, scenario: Scenario) -> np.ndarray:

@@ -43,9 +43,10 @@ from typing import Any
 
 import numpy as np
 
+from companion import scenario
 from companion.core import core as cc
 from companion.core.params import WorldParams
-from sitl import loop, metrics, scenario
+from sitl import loop, metrics
 
 SCHEMA = "skyleash.metrics/1"
 SYNC_HEADLINE = "mean_removed"

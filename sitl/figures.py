@@ -16,8 +16,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from companion import scenario
 from companion.core import roles
-from sitl import loop, scenario
+from sitl import loop
 
 QUAD = "#d62728"
 ROVER = {"with_velocity_estimation": "#e6b800", "without_velocity_estimation": "#7b3294",

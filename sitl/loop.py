@@ -22,12 +22,13 @@ from typing import Any
 
 import numpy as np
 
+from companion import scenario
 from companion.core import core as cc
 from companion.core import roles
 from companion.core import rover as rover_ctl
 from companion.core.model import F64
-from companion.core.params import ParameterError, WorldParams
-from sitl import rover, scenario, sense, world
+from companion.core.params import ParameterError, WorldParams, replace_dotted
+from sitl import rover, sense, world
 
 N_NOISE_QUAD = 13   # att 3, rates 3, pos 3, vel 3, thrust 1
 N_NOISE_ROVER = 3   # pos 2, yaw 1
@@ -82,23 +83,6 @@ class LoopResult:
                                                                      self.rover_pos_m)
 
 
-def _set(obj: Any, dotted: str, value: Any) -> Any:
-    head, _, rest = dotted.partition(".")
-    if not dataclasses.is_dataclass(obj) or head not in {f.name for f in
-                                                         dataclasses.fields(obj)}:
-        raise ParameterError(f"unknown parameter {dotted!r} on {type(obj).__name__}")
-    if rest:
-        return dataclasses.replace(obj, **{head: _set(getattr(obj, head), rest, value)})
-    current = getattr(obj, head)
-    if isinstance(current, bool) and not isinstance(value, bool):
-        raise ParameterError(f"{dotted} expects true/false, got {value!r}")
-    if isinstance(current, float | int) and not isinstance(current, bool):
-        if not isinstance(value, int | float) or isinstance(value, bool):
-            raise ParameterError(f"{dotted} expects a number, got {value!r}")
-        value = float(value)
-    return dataclasses.replace(obj, **{head: value})
-
-
 SHARED_SECTIONS = ("quad", "tether", "rover")
 """Sections that are both the world's truth and the core's model: an override sets both
 (``world.quad.mass_kg`` or ``core.quad.mass_kg`` sets one)."""
@@ -113,15 +97,15 @@ def apply_overrides(wp: WorldParams, cp: cc.CoreParams,
     for key, value in overrides.items():
         head = key.split(".", 1)[0]
         if head == "world":
-            wp = _set(wp, key.split(".", 1)[1], value)
+            wp = replace_dotted(wp, key.split(".", 1)[1], value)
         elif head == "core":
-            cp = _set(cp, key.split(".", 1)[1], value)
+            cp = replace_dotted(cp, key.split(".", 1)[1], value)
         elif head in SHARED_SECTIONS:
-            wp, cp = _set(wp, key, value), _set(cp, key, value)
+            wp, cp = replace_dotted(wp, key, value), replace_dotted(cp, key, value)
         elif head in world_only:
-            wp = _set(wp, key, value)
+            wp = replace_dotted(wp, key, value)
         else:
-            cp = _set(cp, key, value)
+            cp = replace_dotted(cp, key, value)
     return wp, cp
 
 
@@ -131,10 +115,7 @@ def rover_leader_command(odom: Any, path_pos: F64, path_vel: F64, cp: cc.CorePar
     return rover_ctl.twist_from_planar_velocity(v, odom.yaw_rad, cp.rover, allow_reverse=False)
 
 
-def mission_row(sc: scenario.Scenario, t_s: float) -> F64:
-    """The quad leader's setpoint row ``(7,)`` at ``t_s``: path, altitude, zero yaw."""
-    pos, vel = sc.quad_path.at(t_s)
-    return np.array([pos[0], pos[1], sc.quad_altitude_m, vel[0], vel[1], 0.0, 0.0])
+mission_row = scenario.mission_row
 
 
 def initial_world(wm: world.WorldModel, sc: scenario.Scenario, batch: int) -> F64:

@@ -52,6 +52,7 @@ from typing import Any, Protocol
 import numpy as np
 import zenoh
 
+from companion import scenario as scn
 from companion.core import core as cc
 from companion.core import roles
 from companion.core.params import RoverParams
@@ -70,7 +71,6 @@ from protocols.zenoh_keys import (
     rover_keys,
 )
 from sitl import rover as rover_plant
-from sitl import scenario as scn
 from sitl.loop import rover_leader_command
 
 log = logging.getLogger(__name__)

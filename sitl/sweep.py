@@ -26,8 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from companion import scenario
 from companion.core.params import ParameterError, stack
-from sitl import experiments, loop, metrics, scenario
+from sitl import experiments, loop, metrics
 
 DEFAULT_GRID = ("m_v=5:25:1", "c_v=5:25:1")
 ALIASES = {"m_v": "admittance.mass_kg", "c_v": "admittance.damping_n_s_m",

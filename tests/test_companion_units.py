@@ -1,7 +1,7 @@
 """Unit tests of the companion process's pure parts: the supervisor table on a manual clock
 (every (state, event) pair), the command sender (ACK matching, retries, IN_PROGRESS), the
 telemetry → CoreInputs conversion against hand-computed values, the mission reader against
-sitl.scenario, and the per-autopilot command mapping."""
+companion.scenario, and the per-autopilot command mapping."""
 
 from __future__ import annotations
 
@@ -375,14 +375,20 @@ def test_urls():
             parse_url(bad)
 
 
-@pytest.mark.parametrize("name", mi.BUILTINS)
-def test_mission_matches_sitl_scenario(name):
-    from sitl import loop, scenario
-    m, s = mi.load(name), scenario.load(name)
-    for t in np.linspace(0.0, 1.1 * s.duration_s, 301):
-        np.testing.assert_allclose(m.quad_row(t), loop.mission_row(s, t), atol=1e-12)
-    assert (m.duration_s, m.trigger, m.switch_times_s) == (
-        s.duration_s, s.roles.trigger, s.roles.switch_times_s)
+def test_scenario_roles_follow_the_trigger():
+    from companion.core.roles import QUAD_LEADS, ROVER_LEADS
+    from companion.core.telemetry import RoverOdometry
+
+    circle = mi.ScenarioRoles(mi.load("circle"))
+    assert circle.role(49.99, None) == QUAD_LEADS and circle.role(50.0, None) == ROVER_LEADS
+    course = mi.ScenarioRoles(mi.load("obstacle-course"))
+
+    def odom(x_m):
+        return RoverOdometry(pos_m=np.array([[x_m, 0.0]]), yaw_rad=np.zeros(1),
+                             speed_m_s=np.zeros(1))
+    assert course.role(0.0, None) is None                 # no odometry: no grant
+    assert course.role(0.0, odom(5.0)) == QUAD_LEADS
+    assert course.role(0.0, odom(13.0)) == ROVER_LEADS     # 2 m from the obstacle at x = 15 m
 
 
 def test_core_overrides_like_the_loop():

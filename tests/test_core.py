@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
+from companion import scenario
 from companion.core import admittance, eso, estimators, roles
 from companion.core import core as cc
 from companion.core import model as m
@@ -24,7 +25,7 @@ from companion.core.params import (
     stack,
 )
 from companion.core.telemetry import QuadTelemetry, RoverOdometry
-from sitl import loop, metrics, scenario, sense, world
+from sitl import loop, metrics, sense, world
 
 DT = 0.02
 

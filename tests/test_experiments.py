@@ -6,7 +6,8 @@ import json
 
 import pytest
 
-from sitl import experiments, scenario
+from companion import scenario
+from sitl import experiments
 from sitl.__main__ import main
 
 

@@ -18,11 +18,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from companion import scenario
 from companion.core.params import RoverParams, WorldParams
 from protocols import ros2, zenoh_keys
 from protocols.zenoh_keys import KeyStyle, RoverTopics
 from sitl import rover as rover_plant
-from sitl import scenario
 from sitl.host import WorldHost
 from sitl.loop import rover_leader_command
 from sitl.rover_node import (

@@ -314,3 +314,25 @@ class WorldParams:
         if self.wind.enabled and not np.all(np.asarray(self.quad.aero_drag_n_s2_m2) > 0):
             raise ParameterError("wind is set but QuadParams.aero_drag_n_s2_m2 is 0: the wind "
                                  "would have no effect; set a drag coefficient (e.g. 0.05)")
+
+
+def replace_dotted(obj: T, dotted: str, value: Any) -> T:
+    """``obj`` with the field at ``dotted`` (``"admittance.mass_kg"``) set to ``value``, through
+    nested frozen dataclasses. Numbers are coerced to float for float fields; bool fields take
+    only bools. ParameterError names an unknown key or a wrong type (and validation errors pass
+    through)."""
+    head, _, rest = dotted.partition(".")
+    if not dataclasses.is_dataclass(obj) or head not in {f.name for f in
+                                                         dataclasses.fields(obj)}:
+        raise ParameterError(f"unknown parameter {dotted!r} on {type(obj).__name__}")
+    if rest:
+        new: Any = replace_dotted(getattr(obj, head), rest, value)
+        return dataclasses.replace(obj, **{head: new})  # type: ignore[type-var]
+    current = getattr(obj, head)
+    if isinstance(current, bool) and not isinstance(value, bool):
+        raise ParameterError(f"{dotted} expects true/false, got {value!r}")
+    if isinstance(current, float | int) and not isinstance(current, bool):
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise ParameterError(f"{dotted} expects a number, got {value!r}")
+        value = float(value)
+    return dataclasses.replace(obj, **{head: value})  # type: ignore[type-var]

@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from companion import scenario
 from companion.core.params import ParameterError
-from sitl import scenario
 
 
 def add_parser(sub: Any) -> None:

@@ -20,12 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from companion import zenoh_config
+from companion import scenario, zenoh_config
 from companion.core import core as cc
 from companion.core.params import WorldParams
 from protocols import ros2
 from protocols.zenoh_keys import KeyStyle, RoverTopics
-from sitl import loop, scenario
+from sitl import loop
 from sitl.host import WorldHost
 from sitl.rover_node import RoverNode, RoverNodeParams
 

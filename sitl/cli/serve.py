@@ -81,9 +81,9 @@ def add_parser(sub: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from companion import scenario
     from companion.core import core as cc
     from companion.core.params import ParameterError, WorldParams
-    from sitl import scenario
     from sitl.host import WorldHost
     from sitl.loop import apply_overrides
     from sitl.mavlink_autopilot import PARAMS, MavlinkAutopilot, sim_param_values
@@ -137,9 +137,8 @@ def _rover_node(args: argparse.Namespace, host: Any, wp: Any) -> Any:
     """The Zenoh rover node on the shared world (sitl/rover_node.py's integration contract)."""
     import numpy as np
 
-    from companion import zenoh_config
+    from companion import scenario, zenoh_config
     from protocols.zenoh_keys import KeyStyle, RoverTopics
-    from sitl import scenario
     from sitl.cli.rover import DEFAULT_LISTEN
     from sitl.rover_node import RoverNode, RoverNodeParams
 
