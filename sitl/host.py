@@ -104,15 +104,14 @@ class WorldHost:
             if x[m.Z] > 0.0:
                 x[m.N_STATE:world.QUAD.stop] = 0.0
                 return
+        if self._rest_xy is None:   # where it touched down, read before the rows are cleared
+            self._rest_xy = (float(x[m.X]), float(x[m.Y]))
         psi = x[m.PSI]
         x[:m.N_STATE] = 0.0
-        x[m.X] = self._rest_xy[0] if self._rest_xy is not None else x[m.X]
-        x[m.Y] = self._rest_xy[1] if self._rest_xy is not None else x[m.Y]
+        x[m.X], x[m.Y] = self._rest_xy
         x[m.PSI] = psi
         x[m.N_STATE:world.QUAD.stop] = 0.0
         x[world.INTEG] = 0.0
-        if self._rest_xy is None:
-            self._rest_xy = (float(x[m.X]), float(x[m.Y]))
 
     _rest_xy: tuple[float, float] | None = None
 
