@@ -91,6 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true",
                    help="answer every telemetry tick as soon as it arrives (SITL lockstep) "
                    "instead of ticking on the wall clock")
+    p.add_argument("--mission-start", type=float, default=None, metavar="S",
+                   help="the autopilot's clock at which mission time 0 is [s] (agree it with "
+                   "the SITL's --mission-start); default: the mission starts when the "
+                   "companion takes control")
     p.add_argument("--duration", type=_positive, default=None, metavar="S",
                    help="stop after S s of the autopilot's clock (default: the mission's end "
                    "or a signal)")
@@ -160,7 +164,8 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         rt = Runtime(mav, rover, core, m, mi.ScenarioRoles(m), sup,
                      RuntimeConfig(rate_hz=args.rate, lockstep=args.lockstep,
                                    duration_s=args.duration, takeoff_alt_m=args.takeoff,
-                                   origin_enu_m=args.origin))
+                                   origin_enu_m=args.origin,
+                                   mission_start_s=args.mission_start))
 
         def on_signal(signum: int, frame: Any) -> None:
             rt.stop_requested, rt.stop_reason = True, signal.Signals(signum).name

@@ -79,6 +79,9 @@ class RuntimeConfig:
     origin_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """The autopilot's local origin in the scenario's/rover's ENU frame [m]."""
     status_period_s: float = 1.0
+    mission_start_s: float | None = None
+    """The autopilot's clock at which mission time 0 is [s] (a SITL run gives both sides the
+    same); None: mission time starts, and runs, while the core drives (ACTIVE)."""
 
 
 @dataclasses.dataclass
@@ -207,8 +210,11 @@ class Runtime:
             except LocalProtocolError as e:
                 log.error("event=command_not_sent intent=%s reason=%r", intent.value, str(e))
                 self.sup.command_result(intent, False, str(e))
-        # mission clock: advances only while the core drives
-        if self._last_vehicle_t is not None and prev_state is sv.State.ACTIVE \
+        # mission clock: the autopilot's clock from an agreed start, or advancing only while
+        # the core drives
+        if self.cfg.mission_start_s is not None:
+            self.mission_t_s = max(0.0, vt - self.cfg.mission_start_s)
+        elif self._last_vehicle_t is not None and prev_state is sv.State.ACTIVE \
                 and d.state is sv.State.ACTIVE:
             self.mission_t_s += max(0.0, vt - self._last_vehicle_t)
         self._last_vehicle_t = vt

@@ -134,6 +134,10 @@ class RoverNodeParams:
     ``roles.detection_range_m`` when a scenario is given."""
     reject_log_period_s: float = 1.0
     """At most one log line per reject kind per this much simulated time [s]."""
+    mission_start_s: float = 0.0
+    """Simulated time at which the scenario's clock starts [s]: its role schedule and leader
+    path run on ``now_s − mission_start_s`` and the rover only follows before it (a SITL run
+    gives the companion the same start, so both sides agree on mission time)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "style", KeyStyle(self.style))
@@ -348,10 +352,12 @@ class RoverCore:
 
     def _scenario_leads(self, now_s: float, xy_m: np.ndarray) -> bool:
         sc = self.scenario
-        if sc is None:
+        t_mission = now_s - self.params.mission_start_s
+        if sc is None or t_mission < 0.0:
             return False
         if sc.roles.trigger == "schedule":
-            role = roles.scheduled_role(now_s, sc.roles.switch_times_s, sc.roles.initial_role, 1)
+            role = roles.scheduled_role(t_mission, sc.roles.switch_times_s, sc.roles.initial_role,
+                                        1)
         else:
             role = roles.obstacle_role(scn.obstacle_detected(xy_m[None], sc))
         return bool(np.asarray(role).reshape(-1)[0] == roles.ROVER_LEADS)
@@ -376,7 +382,7 @@ class RoverCore:
         self.leader = leader
         if leader:
             assert self.scenario is not None
-            p, v = self.scenario.rover_path.at(now_s)
+            p, v = self.scenario.rover_path.at(now_s - self.params.mission_start_s)
             cmd = rover_leader_command(odom, p, v, self._core_params)
         else:
             cmd = np.asarray([self.gate.command(now_s)], float)

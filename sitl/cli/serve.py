@@ -69,6 +69,9 @@ def add_parser(sub: Any) -> None:
     rv.add_argument("--key-style", choices=("bridge", "rmw_zenoh"), default="bridge",
                     help="zenoh-bridge-ros2dds keys or rmw_zenoh keys + attachment")
     rv.add_argument("--namespace", default="", help="ROS namespace of the rover's topics")
+    rv.add_argument("--mission-start", type=float, default=0.0, metavar="S",
+                    help="simulated time at which the scenario's clock (role schedule, rover "
+                    "leader path) starts; give the companion the same")
     rv.add_argument("--rover-record", metavar="DIR", default=None,
                     help="write the rover's topics as a rosbag2 (MCAP) into DIR")
     from companion import zenoh_config
@@ -148,6 +151,7 @@ def _rover_node(args: argparse.Namespace, host: Any, wp: Any) -> Any:
         clock_origin_ns=0 if args.lockstep else time.time_ns(),
         position_sigma_m=float(np.max(wp.noise.rover_position_m)),
         heading_sigma_rad=float(np.max(wp.noise.rover_heading_rad)),
+        mission_start_s=args.mission_start,
         **({"range_max_m": sc.roles.detection_range_m} if sc else {}))
     conf = zenoh_config.build_config(zenoh_config.options_from_args(args), [DEFAULT_LISTEN])
     return RoverNode(host, conf, params, rover_params=wp.rover, scenario=sc,
