@@ -80,6 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mission: the quad's path and altitude, the role triggers, parameters")
     p.add_argument("--params", default=None, metavar="FILE.toml",
                    help="core parameter overrides (dotted keys, as --param of skyleash-sitl)")
+    p.add_argument("--roles", choices=("arbiter", "scenario"), default="arbiter",
+                   help="who leads: the role arbiter (hosted here as a Zenoh queryable on "
+                   "<namespace>/arbiter; the rover runs the other participant), or the "
+                   "scenario's trigger alone (for a rover without an arbiter participant)")
     p.add_argument("--takeoff", type=_positive, default=None, metavar="ALT",
                    help="arm and take off to ALT m above home when landed; without it the "
                    "companion only joins a quad that is already flying")
@@ -160,8 +164,28 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             print(f"skyleash-companion: cannot open Zenoh session: {e}", file=sys.stderr)
             mav.close()
             return 1
+        arbiter_link = None
+        role_source: Any = mi.ScenarioRoles(m)
+        if args.roles == "arbiter":
+            from companion.arbiter_link import ArbiterHost, ArbiterLink, ArbiterRoles
+
+            host = ArbiterHost(m)
+            try:
+                assert rover.session is not None
+                arbiter_link = ArbiterLink(host, keys.arbiter).open(rover.session)
+            except Exception as e:   # zenoh raises its own ZError
+                print(f"skyleash-companion: cannot declare the arbiter: {e}", file=sys.stderr)
+                rover.close()
+                mav.close()
+                return 1
+
+            def autopilot_clock() -> float | None:
+                att = mav.cache.attitude
+                return None if att is None else att.time_boot_ms / 1000.0
+
+            role_source = ArbiterRoles(host, arbiter_link, autopilot_clock)
         sup = Supervisor(sup_cfg, now=0.0)
-        rt = Runtime(mav, rover, core, m, mi.ScenarioRoles(m), sup,
+        rt = Runtime(mav, rover, core, m, role_source, sup,
                      RuntimeConfig(rate_hz=args.rate, lockstep=args.lockstep,
                                    duration_s=args.duration, takeoff_alt_m=args.takeoff,
                                    origin_enu_m=args.origin,
@@ -172,14 +196,16 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         log.info("event=start mavlink=%s autopilot=%s zenoh=%s keys=cmd_vel:%s,odom:%s,alive:%s "
-                 "scenario=%s rate_hz=%g lockstep=%s takeoff=%s", url, ap, args.zenoh,
+                 "scenario=%s rate_hz=%g lockstep=%s takeoff=%s roles=%s", url, ap, args.zenoh,
                  keys.cmd_vel, keys.odom, keys.alive, m.name, args.rate, args.lockstep,
-                 args.takeoff)
+                 args.takeoff, args.roles)
         try:
             return rt.run()
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
+            if arbiter_link is not None:
+                arbiter_link.close()
             rover.close()
             mav.close()
     finally:

@@ -138,12 +138,20 @@ class RoverLink:
                                   speed_m_s=np.array([msg.linear_flu_m_s[0]])),
                     msg.stamp_ns, now)
 
+    @property
+    def session(self) -> zenoh.Session | None:
+        """The open session (shared with the arbiter's queryable), or None."""
+        return self._session
+
     def odom_age(self, now: float) -> float:
         return float("inf") if self.odom is None else now - self.odom.t_s
 
-    def publish(self, forward_m_s: float, yaw_rate_rad_s: float) -> None:
+    def publish(self, forward_m_s: float, yaw_rate_rad_s: float, *,
+                tag: bytes | None = None) -> None:
         """One cmd_vel (FLU: forward speed, CCW yaw rate). TwistStamped is stamped with the
-        wall clock (a real rover's ROS clock; synchronise the clocks: docs/rover-zenoh.md)."""
+        wall clock (a real rover's ROS clock; synchronise the clocks: docs/rover-zenoh.md).
+        ``tag``: the arbiter's encoded ``EpochTag``, sent as the attachment in bridge style
+        (rmw_zenoh's attachment is its own 33 bytes, so there the tag is not sent)."""
         if self._pub is None:
             return
         twist = ros2.TwistCmd.planar(float(forward_m_s), float(yaw_rate_rad_s))
@@ -157,6 +165,8 @@ class RoverLink:
             att = encode_rmw_attachment(RmwAttachment(sequence_number=self._seq,
                                                       source_timestamp_ns=stamp, gid=self._gid))
             self._pub.put(payload, attachment=att)
+        elif tag is not None:
+            self._pub.put(payload, attachment=tag)
         else:
             self._pub.put(payload)
         self.published += 1

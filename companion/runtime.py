@@ -62,8 +62,14 @@ THRUST_MAX_AGE_S = 0.5
 
 
 class RoleSource(Protocol):
-    """Who leads: the scenario's trigger now, the role arbiter later (``None`` = not granted,
-    so both vehicles hold)."""
+    """Who leads: the role arbiter (:class:`companion.arbiter_link.ArbiterRoles`) or the
+    scenario's trigger (:class:`companion.mission.ScenarioRoles`); ``None`` = not granted, so
+    both vehicles hold.
+
+    A source may also have ``rover_command_tag(zero: bool) -> bytes | None``: the epoch tag
+    to attach to a cmd_vel now, None meaning "do not command the rover" (the arbiter: only
+    while the rover follows under the current epoch).  Without it every cmd_vel goes out
+    untagged."""
 
     def role(self, mission_t_s: float, rover: RoverOdometry | None) -> int | None: ...
 
@@ -82,6 +88,11 @@ class RuntimeConfig:
     mission_start_s: float | None = None
     """The autopilot's clock at which mission time 0 is [s] (a SITL run gives both sides the
     same); None: mission time starts, and runs, while the core drives (ACTIVE)."""
+    role_gap_s: float = 0.5
+    """In ACTIVE, a role that goes from granted to None is a handover gap for this long [s,
+    autopilot clock] (the arbiter's lease): the quad holds its last setpoint (zero velocity),
+    the rover gets zero, the core pauses, and the next grant continues from that setpoint
+    (bumpless).  Longer without a role: the supervisor's HOLD (``NO_ROLE``)."""
 
 
 @dataclasses.dataclass
@@ -138,6 +149,10 @@ class Runtime:
         self._role: int | None = None
         self._last_out: cc.CoreOutputs | None = None
         self._warned_imu = False
+        self._gap_since: float | None = None
+        self._gap_sp: np.ndarray | None = None
+        self._tagger: Callable[[bool], bytes | None] | None = getattr(
+            role_source, "rover_command_tag", None)
 
     # -- observation ------------------------------------------------------------------------
 
@@ -169,13 +184,27 @@ class Runtime:
             in_air = bool(hb and hb.armed) and alt > 0.5
         odom = self.rover.odom.odom if self.rover.odom is not None else None
         self._role = self.roles.role(self.mission_t_s, odom)
+        role_known = self._role is not None
+        vt = self.vehicle_time(now)
+        if self._role is None and self.sup.state is sv.State.ACTIVE \
+                and self._last_out is not None:
+            if self._gap_since is None:
+                self._gap_since = vt
+                sp = np.array(self._last_out.quad_setpoint[0], dtype=float)
+                sp[3:6] = 0.0
+                self._gap_sp = sp
+                log.info("event=role_gap t_vehicle=%.3f mission_t=%.2f: holding the last "
+                         "setpoint until the next grant", vt, self.mission_t_s)
+            role_known = vt - self._gap_since < self.cfg.role_gap_s
+        elif self._role is not None or self.sup.state is not sv.State.ACTIVE:
+            self._gap_since, self._gap_sp = None, None
         return sv.Observation(
             autopilot_known=ap is not None and hb is not None,
             heartbeat_age_s=c.age(hb, now), telemetry_age_s=c.telemetry_age(now),
             in_air=in_air, altitude_m=alt, mode=hb.mode if hb else None,
             control_mode=control_mode_name(ap) if ap else "OFFBOARD",
             rover_odom_age_s=self.rover.odom_age(now), rover_alive=self.rover.alive,
-            role_known=self._role is not None, shutdown=self.stop_requested,
+            role_known=role_known, shutdown=self.stop_requested,
             vehicle_time_s=self.vehicle_time(now))
 
     # -- one tick ---------------------------------------------------------------------------
@@ -270,6 +299,10 @@ class Runtime:
             t0 = time.perf_counter()
             c = self.mav.cache
             odom = self.rover.odom
+            if self._role is None and self._gap_sp is not None:   # handover gap: hold
+                self.mav.send_setpoint(self._gap_sp, now, self.cfg.origin_enu_m)
+                self._publish_rover(0.0, 0.0, zero=True)
+                return
             if c.attitude is None or c.local_position is None or odom is None \
                     or self._role is None:
                 return
@@ -283,7 +316,8 @@ class Runtime:
             self._last_out = out
             self.mav.send_setpoint(out.quad_setpoint[0], now, self.cfg.origin_enu_m)
             if d.rover is sv.RoverOut.CORE and bool(out.rover_cmd_active[0]):
-                self.rover.publish(float(out.rover_cmd[0, 0]), float(out.rover_cmd[0, 1]))
+                self._publish_rover(float(out.rover_cmd[0, 0]), float(out.rover_cmd[0, 1]),
+                                    zero=False)
             self.stats.compute_s.append(t1 - t0)
             self.stats.output_s.append(time.perf_counter() - t0)
             self.stats.core_ticks += 1
@@ -293,7 +327,19 @@ class Runtime:
         elif d.quad is sv.QuadOut.HOLD_POSITION and send_quad and self._hold_sp is not None:
             self.mav.send_setpoint(self._hold_sp, now, self.cfg.origin_enu_m)
         if d.rover is sv.RoverOut.ZERO:
-            self.rover.publish(0.0, 0.0)
+            self._publish_rover(0.0, 0.0, zero=True)
+
+    def _publish_rover(self, forward_m_s: float, yaw_rate_rad_s: float, *, zero: bool) -> None:
+        """cmd_vel with the role source's epoch tag; not sent when the source refuses."""
+        if self._tagger is None:
+            self.rover.publish(forward_m_s, yaw_rate_rad_s)
+            return
+        tag = self._tagger(zero)
+        if tag is None:
+            if zero:   # no epoch known yet: an untagged stop is still a stop
+                self.rover.publish(0.0, 0.0)
+            return
+        self.rover.publish(forward_m_s, yaw_rate_rad_s, tag=tag)
 
     def _status(self, now: float, obs: sv.Observation) -> None:
         pose = self._enu_pose()

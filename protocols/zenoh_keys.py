@@ -19,6 +19,12 @@ The liveliness key ``<namespace>/alive`` (``alive`` with no namespace) is a skyl
 convention, the same in both styles: it is not a ROS entity, so neither the bridge nor
 rmw_zenoh defines or maps it.  Each vehicle declares it as a Zenoh liveliness token.
 
+The role arbiter's key ``<namespace>/arbiter`` (``arbiter`` with no namespace) is the other
+skyleash convention, also the same in both styles: the companion declares a **queryable** on
+it (it hosts the :class:`protocols.arbiter.Arbiter`), and the rover's participant polls it
+with ``get``, the query payload an encoded ``Request``/``Release``, each reply an encoded
+``Reply`` (docs/arbiter.md, "On the wire").
+
 Names given here are validated as ROS 2 names (tokens of ``[A-Za-z_][A-Za-z0-9_]*`` joined by
 ``/``); a bad one is our configuration error, a :class:`LocalProtocolError`.
 """
@@ -44,6 +50,7 @@ class KeyStyle(enum.StrEnum):
 
 
 ALIVE_CHUNK = "alive"
+ARBITER_CHUNK = "arbiter"
 
 _TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
@@ -110,6 +117,11 @@ def alive_key(namespace: str) -> str:
     return _join(ros_name(namespace, "namespace"), ALIVE_CHUNK)
 
 
+def arbiter_key(namespace: str) -> str:
+    """The role arbiter's queryable key for the pair in ``namespace``: ``<namespace>/arbiter``."""
+    return _join(ros_name(namespace, "namespace"), ARBITER_CHUNK)
+
+
 @dataclass(frozen=True, kw_only=True)
 class RoverTopics:
     """Where the rover's topics live, independent of the key style."""
@@ -148,6 +160,8 @@ class RoverKeys:
     odom: str
     obstacle_range: str
     alive: str
+    arbiter: str
+    """The role arbiter's queryable (:func:`arbiter_key`; not a ROS entity)."""
 
     @property
     def needs_attachment(self) -> bool:
@@ -160,7 +174,8 @@ def rover_keys(
 ) -> RoverKeys:
     """Keys for ``topics`` in ``style`` (``domain_id`` is used by rmw_zenoh only).
 
-    With the defaults: bridge → ``cmd_vel``, ``odom``, ``obstacle_range``, ``alive``;
+    With the defaults: bridge → ``cmd_vel``, ``odom``, ``obstacle_range``, ``alive``,
+    ``arbiter``;
     rmw_zenoh → ``0/cmd_vel/geometry_msgs::msg::dds_::Twist_/RIHS01_9c45…``, and so on.
     """
     try:
@@ -175,6 +190,7 @@ def rover_keys(
             odom=bridge_key(t.namespace, t.odom),
             obstacle_range=bridge_key(t.namespace, t.obstacle_range),
             alive=alive_key(t.namespace),
+            arbiter=arbiter_key(t.namespace),
         )
     return RoverKeys(
         style=style,
@@ -182,6 +198,7 @@ def rover_keys(
         odom=rmw_zenoh_key(domain_id, t.namespace, t.odom, ODOMETRY),
         obstacle_range=rmw_zenoh_key(domain_id, t.namespace, t.obstacle_range, RANGE),
         alive=alive_key(t.namespace),
+        arbiter=arbiter_key(t.namespace),
     )
 
 

@@ -36,11 +36,22 @@ Behaviour (ros2_control ``diff_drive_controller`` where it has a convention):
   (:func:`sitl.loop.rover_leader_command`) and ignores ``cmd_vel`` (samples are counted as
   ``ignored_leader`` and dropped, so on return to follower it stays stopped until a fresh
   command).  :meth:`RoverCore.set_leader` switches it; ``set_leader(None)`` hands the choice
-  to the scenario's role trigger (schedule or obstacles) until the role arbiter exists.
+  to the scenario's role trigger (schedule or obstacles).
+- Arbiter mode (:meth:`RoverCore.use_arbiter`, ``--rover-role arbiter``): the rover's side of
+  the role arbiter (:class:`protocols.arbiter.Participant`, ``Side.ROVER``, on the simulated
+  clock).  Its requests leave as Zenoh ``get`` on ``<ns>/arbiter`` (the companion's
+  queryable); replies are queued by the Zenoh callback and fed to the participant at the next
+  tick, never awaited.  The role decides: LEAD → drive the scenario path on mission time
+  (cmd_vel ignored), FOLLOW → obey cmd_vel, HOLD → zero velocity.  It asks for the lead while
+  its obstacle sensor (the scenario's obstacles within ``roles.detection_range_m`` of the
+  true position) sees one.  A cmd_vel whose attachment is an arbiter ``EpochTag`` is fenced
+  (:meth:`~protocols.arbiter.Participant.accept_command`: current epoch, FOLLOW, age); an
+  untagged one is taken only while following.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import hashlib
 import logging
@@ -57,6 +68,7 @@ from companion.core import core as cc
 from companion.core import roles
 from companion.core.params import RoverParams
 from companion.core.telemetry import RoverOdometry
+from protocols import arbiter as arb
 from protocols import frames, ros2
 from protocols.errors import RemoteProtocolError
 from protocols.zenoh_keys import (
@@ -85,6 +97,8 @@ inverts the covariance does not divide by zero."""
 
 REASON_STALE = "stale"
 REASON_IGNORED_LEADER = "ignored_leader"
+REASON_FENCED = "fenced"
+REASON_NOT_FOLLOWING = "not_following"
 _EPS_S = 1e-9
 
 
@@ -288,6 +302,34 @@ class RoverCore:
         self._prev_yaw: tuple[float, float] | None = None
         self._pending: list[Outgoing] = []
         self.ticks = 0
+        self.participant: arb.Participant | None = None
+        """The rover's arbiter side (arbiter mode), else None."""
+        self.role: arb.Role | None = None
+        """The participant's role at the last tick (arbiter mode)."""
+        self.last_reply_s: float | None = None
+        """Simulated time of the last arbiter reply taken in."""
+        self.role_changes: list[tuple[float, arb.Role, int]] = []
+        """(time, role, epoch) at every role change (arbiter mode)."""
+
+    def use_arbiter(self, params: arb.ArbiterParams | None = None) -> arb.Participant:
+        """Arbiter mode (module docstring); returns the participant."""
+        if self.scenario is None:
+            raise ValueError("arbiter mode needs a scenario (the path to drive when leading)")
+        self.participant = arb.Participant(arb.Side.ROVER, params)
+        self._leader_override = False
+        return self.participant
+
+    def arbiter_receive(self, payload: bytes, now_s: float) -> None:
+        """One reply payload from the arbiter, taken in at tick ``now_s`` (never raises)."""
+        if self.participant is not None:
+            self.participant.receive_bytes(payload, now_s)
+            self.last_reply_s = now_s
+
+    def arbiter_outgoing(self, now_s: float) -> list[bytes]:
+        """Request/release payloads to send as queries now (``now_s``: before sending)."""
+        if self.participant is None:
+            return []
+        return self.participant.bytes_to_send(now_s)
 
     # --- inputs ------------------------------------------------------------------------------
 
@@ -321,6 +363,13 @@ class RoverCore:
         if self.leader:
             return self._reject(REASON_IGNORED_LEADER, "cmd_vel while leading", now_s,
                                 warn=False)
+        if self.participant is not None:
+            why = self._fence(attachment, now_s)
+            if why is not None:
+                return self._reject(why, f"{key}: refused by the arbiter's fencing "
+                                    f"(epoch {self.participant.epoch}, role "
+                                    f"{self.participant.role(now_s).value})", now_s,
+                                    warn=False)
         v, w = twist.linear_flu_m_s[0], twist.angular_flu_rad_s[2]
         why = self.gate.offer(v, w, t_cmd, now_s)
         if why is not None:
@@ -329,6 +378,23 @@ class RoverCore:
         self._pending.append(Outgoing("cmd_vel", self.params.ros_topic(self.params.topics.cmd_vel),
                                       self.params.topics.cmd_vel_type, bytes(payload),
                                       self.stamp_ns(now_s)))
+        return None
+
+    def _fence(self, attachment: bytes | None, now_s: float) -> str | None:
+        p = self.participant
+        assert p is not None
+        tag = None
+        if attachment is not None and not self.keys.needs_attachment:
+            try:
+                msg = arb.decode(attachment)
+            except RemoteProtocolError:
+                msg = None
+            tag = msg if isinstance(msg, arb.EpochTag) else None
+        if tag is None:
+            return None if p.role(now_s) is arb.Role.FOLLOW else REASON_NOT_FOLLOWING
+        stamp = p.local_time_of(tag.stamp_s)
+        if stamp is None or not p.accept_command(tag.epoch, stamp, now_s):
+            return REASON_FENCED
         return None
 
     def _reject(self, kind: str, detail: str, now_s: float, *, warn: bool = True) -> str:
@@ -362,6 +428,29 @@ class RoverCore:
             role = roles.obstacle_role(scn.obstacle_detected(xy_m[None], sc))
         return bool(np.asarray(role).reshape(-1)[0] == roles.ROVER_LEADS)
 
+    def _arbiter_role(self, now_s: float) -> tuple[bool, bool]:
+        """(leader, hold) from the participant, after telling it whether an obstacle is seen."""
+        p, sc = self.participant, self.scenario
+        assert p is not None and sc is not None
+        wants = False
+        if sc.obstacles:
+            true_xy = np.asarray(self.host.truth().rover_pose, float)[:2]
+            wants = bool(scn.obstacle_detected(true_xy[None], sc)[0])
+        p.set_wants_lead(wants, now_s)
+        p.handle_deadline(now_s)
+        role = p.role(now_s)
+        if role is not self.role:
+            self.role_changes.append((now_s, role, p.epoch))
+            log.info("event=role side=rover role=%s epoch=%d t_sim=%.3f mission_t=%.3f "
+                     "last_reply_t_sim=%s wants_lead=%s accepted=%d ignored_leader=%d",
+                     role.value, p.epoch, now_s, now_s - self.params.mission_start_s,
+                     "-" if self.last_reply_s is None else f"{self.last_reply_s:.3f}", wants,
+                     self.accepted, self.rejected.get(REASON_IGNORED_LEADER, 0))
+            if role is arb.Role.HOLD:
+                self.gate.clear()
+            self.role = role
+        return role is arb.Role.LEAD, role is arb.Role.HOLD
+
     def deadline(self) -> float | None:
         """When the held cmd_vel goes stale [s] (``None`` if there is none)."""
         return self.gate.deadline()
@@ -374,7 +463,11 @@ class RoverCore:
         yaw = float(np.asarray(odom.yaw_rad).reshape(-1)[0])
         speed = float(np.asarray(odom.speed_m_s).reshape(-1)[0])
         override = self._leader_override
-        leader = self._scenario_leads(now_s, xy) if override is None else override
+        hold = False
+        if self.participant is not None:
+            leader, hold = self._arbiter_role(now_s)
+        else:
+            leader = self._scenario_leads(now_s, xy) if override is None else override
         if leader and self.scenario is None:
             raise RuntimeError("leader mode needs a scenario (the path to drive)")
         if leader and not self.leader:
@@ -382,8 +475,10 @@ class RoverCore:
         self.leader = leader
         if leader:
             assert self.scenario is not None
-            p, v = self.scenario.rover_path.at(now_s - self.params.mission_start_s)
+            p, v = self.scenario.rover_path.at(max(0.0, now_s - self.params.mission_start_s))
             cmd = rover_leader_command(odom, p, v, self._core_params)
+        elif hold:
+            cmd = np.zeros((1, 2))
         else:
             cmd = np.asarray([self.gate.command(now_s)], float)
         cmd = rover_plant.clamp_command(np.asarray(cmd, float).reshape(1, 2), self.rover_params)
@@ -534,8 +629,8 @@ class RoverNode:
       ``host.rover_cmd``, and publishes odom / range / cmd_vel_out when due.  The node never
       advances the world and never reads the wall clock; odom at 50 Hz needs ticks of at
       most 20 ms.  ``host.telemetry()`` is called once per tick.
-    - ``set_leader(True | False | None)`` switches leader mode between ticks (the role
-      arbiter's hook).
+    - ``set_leader(True | False | None)`` switches leader mode between ticks;
+      ``use_arbiter()`` before ``open()`` hands it to the role arbiter (module docstring).
     - ``close()`` (or leaving the ``with``) undeclares everything — subscribers see the
       liveliness token's DELETE — and closes the bag.  Idempotent.
     - ``accepted`` / ``rejected`` / ``core`` expose the counters and the sans-I/O core.
@@ -558,6 +653,11 @@ class RoverNode:
         self._pubs: dict[str, Any] = {}
         self._seq: dict[str, int] = {}
         self._gid: dict[str, bytes] = {}
+        self._replies: collections.deque[bytes] = collections.deque(maxlen=64)
+        self.query_timeout_s = 0.25
+        """Wall-clock timeout of one arbiter ``get`` [s] (a lost reply is a lost poll)."""
+        self.queries = 0
+        self.query_errors = 0
 
     @property
     def params(self) -> RoverNodeParams:
@@ -577,6 +677,18 @@ class RoverNode:
 
     def set_leader(self, leader: bool | None) -> None:
         self.core.set_leader(leader)
+
+    def use_arbiter(self, params: arb.ArbiterParams | None = None) -> arb.Participant:
+        """Arbiter mode (module docstring): the rover's participant polls ``<ns>/arbiter``."""
+        return self.core.use_arbiter(params)
+
+    def _on_reply(self, reply: Any) -> None:
+        # Zenoh's thread: only enqueue (deque.append is atomic); the tick feeds the participant
+        ok = reply.ok
+        if ok is None:
+            self.query_errors += 1
+            return
+        self._replies.append(ok.payload.to_bytes())
 
     def open(self) -> RoverNode:
         if self._session is not None:
@@ -636,6 +748,8 @@ class RoverNode:
 
     def tick(self, now_s: float) -> None:
         """One control tick at simulated time ``now_s`` (class docstring)."""
+        while self._replies:
+            self.core.arbiter_receive(self._replies.popleft(), now_s)
         if self._sub is not None:
             while (sample := self._sub.try_recv()) is not None:
                 att = sample.attachment
@@ -654,6 +768,16 @@ class RoverNode:
                     pub.put(o.payload)
             if self._recorder is not None:
                 self._recorder.write(o)
+        if self._session is not None:
+            for q in self.core.arbiter_outgoing(now_s):   # now_s was read before sending
+                self.queries += 1
+                try:
+                    self._session.get(self.core.keys.arbiter, self._on_reply, payload=q,
+                                      timeout=self.query_timeout_s,
+                                      consolidation=zenoh.ConsolidationMode.NONE)
+                except Exception as e:   # a failed poll is a lost poll; the lease decides
+                    self.query_errors += 1
+                    log.debug("arbiter get failed: %s", e)
 
 
 def _quietly(fn: Any) -> None:

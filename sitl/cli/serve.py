@@ -63,9 +63,10 @@ def add_parser(sub: Any) -> None:
     rv.add_argument("--scenario", default=None,
                     help="scenario (built-in or TOML) for the rover's leader path, obstacles "
                     "and role trigger; None: the rover only follows cmd_vel")
-    rv.add_argument("--rover-role", choices=("follower", "leader", "scenario"),
-                    default="follower", help="follow cmd_vel, drive the scenario path, or "
-                    "switch as the scenario's role trigger says")
+    rv.add_argument("--rover-role", choices=("arbiter", "follower", "leader", "scenario"),
+                    default=None, help="the role arbiter decides (the companion hosts it; "
+                    "default with --scenario), follow cmd_vel (default without), drive the "
+                    "scenario path, or switch as the scenario's role trigger says")
     rv.add_argument("--key-style", choices=("bridge", "rmw_zenoh"), default="bridge",
                     help="zenoh-bridge-ros2dds keys or rmw_zenoh keys + attachment")
     rv.add_argument("--namespace", default="", help="ROS namespace of the rover's topics")
@@ -116,16 +117,22 @@ def run(args: argparse.Namespace) -> int:
     ap = MavlinkAutopilot(args.autopilot, sysid=args.sysid, param_overrides=ap_over,
                           sim_values=sim_param_values(wp), unix_epoch_s=time.time(),
                           truth_rate_hz=args.truth_rate, tick_dt_s=args.tick,
-                          gravity_m_s2=float(np.asarray(wp.quad.gravity_m_s2).reshape(-1)[0]))
+                          gravity_m_s2=float(np.asarray(wp.quad.gravity_m_s2).reshape(-1)[0]),
+                          home_enu_m=(args.quad_start[0], args.quad_start[1], 0.0))
     record = open(args.record, "wb") if args.record else None
     try:
         with contextlib.ExitStack() as stack:
             tickers = []
             if args.rover:
                 try:
-                    node = stack.enter_context(_rover_node(args, host, wp))
-                    node.set_leader({"follower": False, "leader": True,
-                                     "scenario": None}[args.rover_role])
+                    node = _rover_node(args, host, wp)
+                    role = args.rover_role or ("arbiter" if args.scenario else "follower")
+                    if role == "arbiter":
+                        node.use_arbiter()
+                    else:
+                        node.set_leader({"follower": False, "leader": True,
+                                         "scenario": None}[role])
+                    stack.enter_context(node)
                 except (ValueError, scenario.ScenarioError) as e:
                     print(f"skyleash-sitl serve: {e}", file=sys.stderr)
                     return 2
