@@ -260,12 +260,16 @@ class MavlinkAutopilot:
                  home: Home | None = None, param_overrides: Mapping[str, float] | None = None,
                  sim_values: Mapping[str, float] | None = None, unix_epoch_s: float = 0.0,
                  truth_rate_hz: float = 10.0, tick_dt_s: float = 0.02,
-                 gravity_m_s2: float = 9.81) -> None:
+                 gravity_m_s2: float = 9.81,
+                 home_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
         if personality not in PARAMS:
             raise ValueError(f"unknown personality {personality!r}")
         self.personality: Personality = personality
         self.sysid, self.compid = sysid, compid
         self.home = home or Home()
+        self.home_enu_m = np.asarray(home_enu_m, dtype=float)
+        """Where the local frame's origin (the EKF origin: where the quad powered up) is in the
+        world, ENU [m]. Everything on the wire is relative to it, as on a real autopilot."""
         self.unix_epoch_s = unix_epoch_s
         self.tick_dt_s = tick_dt_s
         self.g = gravity_m_s2
@@ -321,7 +325,7 @@ class MavlinkAutopilot:
         """Give the estimator's view at ``now`` (call once per tick before :meth:`tick`)."""
         prev = self._snap
         dt = now - prev.t_s if prev is not None else 0.0
-        self._snap = Snapshot.from_telemetry(now, tel, np.zeros(3),
+        self._snap = Snapshot.from_telemetry(now, tel, self.home_enu_m,
                                              prev.vel_ned_m_s if prev else None, dt, self.g)
         self._view = VehicleView(pos_m=tel.pos_m[0].copy(), vel_m_s=tel.vel_m_s[0].copy(),
                                  yaw_rad=float(tel.att_rad[0, 2]))
@@ -452,7 +456,7 @@ class MavlinkAutopilot:
         """Resolve the frame (§2.3 PX4, §3.3 ArduPilot) to absolute ENU axes."""
         fr = pt.frame
         yaw_ned = float(frames.yaw_enu_to_ned(vs.yaw_rad))
-        pos_ned_now = frames.enu_to_ned(vs.pos_m)
+        pos_ned_now = frames.enu_to_ned(vs.pos_m - self.home_enu_m)
 
         def rot(v: tuple[float | None, ...]) -> tuple[float | None, ...]:
             if all(c is None for c in v):
@@ -480,17 +484,22 @@ class MavlinkAutopilot:
         def enu(v: tuple[float | None, ...]) -> tuple[float | None, float | None,
                                                       float | None]:
             return (v[1], v[0], None if v[2] is None else -v[2])
+        home = self.home_enu_m
+        pos_enu = tuple(None if c is None else c + float(home[i])   # local -> world
+                        for i, c in enumerate(enu(pos)))
         return ExternalTarget(
-            pos_m=enu(pos), vel_m_s=enu(vel), acc_m_s2=enu(acc),
+            pos_m=pos_enu, vel_m_s=enu(vel), acc_m_s2=enu(acc),
             yaw_rad=None if yaw is None else float(frames.yaw_ned_to_enu(yaw)),
             yaw_rate_rad_s=None if yaw_rate is None else -yaw_rate)
 
     def _check_envelope(self, t: ExternalTarget) -> None:
         key = "SET_POSITION_TARGET_LOCAL_NED"
         p = self.params
-        x, y, z = t.pos_m
+        x, y, z = t.pos_m   # world ENU; the envelope is about home
+        hx, hy = float(self.home_enu_m[0]), float(self.home_enu_m[1])
         if x is not None or y is not None:
-            r = math.hypot(x or 0.0, y or 0.0)
+            r = math.hypot((x - hx) if x is not None else 0.0,
+                           (y - hy) if y is not None else 0.0)
             if r > p["SIM_ENV_R_M"]:
                 raise RemoteProtocolError(f"position {r:.1f} m from home beyond the "
                                           f"{p['SIM_ENV_R_M']:.0f} m envelope", key=key)
@@ -825,7 +834,7 @@ class MavlinkAutopilot:
 
     def _pos_target(self, s: Snapshot) -> list[Any]:
         sp = self.modes.setpoint
-        p = frames.enu_to_ned(sp[0:3])
+        p = frames.enu_to_ned(sp[0:3] - self.home_enu_m)
         v = frames.enu_to_ned(sp[3:6])
         yaw = float(frames.yaw_enu_to_ned(float(sp[6])))
         return [self._mav.position_target_local_ned_encode(
@@ -856,7 +865,8 @@ class MavlinkAutopilot:
         if t is None:
             return []
         f = frames.enu_to_ned(t.tether_force_on_quad_n)
-        rn = frames.enu_to_ned(np.array([t.rover_pose[0], t.rover_pose[1], 0.0]))
+        rn = frames.enu_to_ned(np.array([t.rover_pose[0], t.rover_pose[1], 0.0])
+                               - self.home_enu_m)
         ryaw = float(frames.yaw_enu_to_ned(float(t.rover_pose[2])))
         tus = self._t_us()
         return [self._mav.debug_vect_encode(b"TETHER_F", tus, f[0], f[1], f[2]),
