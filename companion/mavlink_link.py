@@ -325,8 +325,10 @@ class MavlinkLink:
             msgs, cmds = stream_requests(ap, self.rate_hz, target_system=self.target_system)
             for m in msgs:
                 self._send(m)
-            for cid, params in cmds:
-                if self.commands.pending(cid) == 0:
+            # every interval request, each its own command (the sender queues same-id
+            # commands one after the other); none if a previous round is still outstanding
+            if all(self.commands.pending(cid) == 0 for cid, _ in cmds):
+                for cid, params in cmds:
                     self.commands.submit(cid, params, now)
             log.info("MAVLink %s: %s detected; requesting telemetry at %g Hz", self.url, ap,
                      self.rate_hz)
@@ -364,12 +366,14 @@ class MavlinkLink:
     def send_setpoint(self, sp_enu: Any, now: float,
                       origin_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
         """SET_POSITION_TARGET_LOCAL_NED for a core setpoint row ``[x y z vx vy vz yaw]`` ENU:
-        position and yaw (velocity is not sent: the core's quad follower has no velocity
-        feed-forward by default, and ArduPilot would treat pos+vel as a trajectory)."""
+        position, velocity and yaw, all of the row — the leader's path velocity is the
+        autopilot's velocity feed-forward, as in the in-process loop (PX4 and ArduPilot both
+        take a position + velocity target; the quad follower's velocity is zero unless the core
+        sets ``quad_velocity_feedforward``)."""
         ap = self.autopilot
-        pos, _vel, yaw = enu_setpoint_to_ned(sp_enu, origin_enu_m)
+        pos, vel, yaw = enu_setpoint_to_ned(sp_enu, origin_enu_m)
         msg = setpoints.position_target_local_ned(
-            self.time_boot_ms(now), pos, None, yaw, target_system=self.target_system,
+            self.time_boot_ms(now), pos, vel, yaw, target_system=self.target_system,
             target_component=1, autopilot=ap)
         self._send(msg)
 

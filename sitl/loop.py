@@ -162,10 +162,13 @@ def _recorded(name: str, x: F64, out: cc.CoreOutputs, rover_cmd: F64, mission: F
 def run(sc: scenario.Scenario, wp: WorldParams, cp: cc.CoreParams, *, batch: int = 1,
         seeds: Sequence[int] | None = None,
         on_tick: Callable[[float, cc.CoreInputs], None] | None = None,
-        record: Sequence[str] = RECORD_ALL) -> LoopResult:
+        record: Sequence[str] = RECORD_ALL, pre_roll_s: float = 0.0) -> LoopResult:
     """Run ``sc`` for every element of a (possibly batched) parameter set. ``seeds`` per element
     (default ``sc.seed`` for all). ``on_tick`` sees each tick's core inputs (for tests).
-    ``record`` names the :class:`LoopResult` fields to keep (others are empty arrays)."""
+    ``record`` names the :class:`LoopResult` fields to keep (others are empty arrays).
+    ``pre_roll_s`` runs the closed loop that long with the mission held at its start before
+    mission time 0 (unrecorded): the tether's pretension, the autopilot's integrator and the
+    ESO settle, as they do over sockets between takeoff and the mission start."""
     seeds = list(seeds) if seeds is not None else [sc.seed] * batch
     if len(seeds) != batch:
         raise ValueError(f"{len(seeds)} seeds for a batch of {batch}")
@@ -190,8 +193,9 @@ def run(sc: scenario.Scenario, wp: WorldParams, cp: cc.CoreParams, *, batch: int
     keep = set(record)
     state: cc.CoreState | None = None
     prev_sp = world.hold_inputs(x, wm).setpoint
-    for k in range(n_ticks + 1):
-        t = k * dt_c
+    n_pre = round(pre_roll_s / dt_c)
+    for k in range(-n_pre, n_ticks + 1):
+        t = max(k, 0) * dt_c
         draws = qn.next() if qn is not None else None
         tel_q = sense.quad_telemetry(x, prev_sp, wm, None if draws is None
                                      else draws[:, :N_NOISE_QUAD])
@@ -211,8 +215,9 @@ def run(sc: scenario.Scenario, wp: WorldParams, cp: cc.CoreParams, *, batch: int
         rp, rv = sc.rover_path.at(t)
         rover_cmd = np.where(out.rover_cmd_active[:, None], out.rover_cmd,
                              rover_leader_command(tel_r, rp, rv, cp))
-        for name in keep:
-            rec[name].append(_recorded(name, x, out, rover_cmd, mission, rp, wm))
+        if k >= 0:
+            for name in keep:
+                rec[name].append(_recorded(name, x, out, rover_cmd, mission, rp, wm))
         if k == n_ticks:
             break
         u = world.Inputs(setpoint=out.quad_setpoint, rover_cmd=rover_cmd,
