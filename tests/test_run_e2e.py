@@ -4,8 +4,12 @@ Zenoh (lockstep), against the in-process loop on the same scenario and seed."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
+from rosbags.highlevel import AnyReader
 
 from companion import scenario
 from sitl import experiments, loop
@@ -49,4 +53,12 @@ def test_run_circle_over_sockets_matches_in_process(tmp_path, autopilot, in_proc
     for name in ("quad.tlog", "companion.tlog"):
         assert (out / name).stat().st_size > 100_000
     assert "sockets" in (out / "report.md").read_text()
-    assert (out / "rover.mcap" / "metadata.yaml").is_file()
+    # the traces open with the ordinary tools: pymavlink's mavlogdump.py and rosbags
+    dump = subprocess.run([str(Path(sys.executable).parent / "mavlogdump.py"), "--types",
+                           "SET_POSITION_TARGET_LOCAL_NED", str(out / "quad.tlog")],
+                          capture_output=True, text=True, timeout=120)
+    assert dump.returncode == 0 and dump.stdout.count("SET_POSITION_TARGET_LOCAL_NED") > 1000
+    with AnyReader([out / "rover.mcap"]) as bag:
+        types = {c.topic: c.msgtype for c in bag.connections}
+        assert types["/odom"] == "nav_msgs/msg/Odometry"
+        assert bag.message_count > 5000
