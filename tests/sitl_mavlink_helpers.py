@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -135,3 +136,36 @@ class Client:
 
 def dist(a: Sequence[float], b: Sequence[float]) -> float:
     return math.sqrt(sum((x - y) ** 2 for x, y in zip(a, b, strict=True)))
+
+
+@contextlib.contextmanager
+def process(args: Sequence[str], log_path: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """``python ARGS`` (e.g. ``-m companion …``) from the repository root, its output in
+    ``log_path``; stopped by PID."""
+    log = open(log_path, "wb")
+    proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=log,
+                            stderr=subprocess.STDOUT)
+    try:
+        yield proc
+    finally:
+        stop(proc)
+        log.close()
+
+
+def wait_log(path: Path, pattern: str, timeout: float,
+             proc: subprocess.Popen[bytes] | None = None) -> re.Match[str]:
+    """The first match of ``pattern`` in the log at ``path`` within ``timeout`` [s] (also after
+    ``proc`` has exited); AssertionError with the log's tail otherwise."""
+    end = time.monotonic() + timeout
+    rx = re.compile(pattern)
+    while time.monotonic() < end:
+        m = rx.search(path.read_text(errors="replace"))
+        if m:
+            return m
+        if proc is not None and proc.poll() is not None:
+            m = rx.search(path.read_text(errors="replace"))
+            if m:
+                return m
+            break
+        time.sleep(0.05)
+    raise AssertionError(f"{pattern!r} not in {path.name}:\n{path.read_text()[-3000:]}")

@@ -20,21 +20,18 @@ A 20 s circle with the switch at mission time 10 s (the built-in circle's 50 s s
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import math
 import os
 import re
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
-from sitl_mavlink_helpers import free_port, stop
+from sitl_mavlink_helpers import free_port, process, wait_log
 
 from protocols import ros2
 from protocols.mavlink.tlog import TlogReader
@@ -75,34 +72,6 @@ ROVER_ROLE = re.compile(r"event=role side=rover role=(\w+) epoch=(\d+) t_sim=([\
 def rover_path(t: float) -> tuple[float, float]:
     a = PHASE + 2 * math.pi * t / PERIOD
     return CENTER[0] + RADIUS * math.cos(a), CENTER[1] + RADIUS * math.sin(a)
-
-
-@contextlib.contextmanager
-def process(args: list[str], log_path: Path):
-    log = open(log_path, "wb")
-    proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=log,
-                            stderr=subprocess.STDOUT)
-    try:
-        yield proc
-    finally:
-        stop(proc)
-        log.close()
-
-
-def wait_log(path: Path, pattern: str, timeout: float, proc=None) -> re.Match:
-    end = time.monotonic() + timeout
-    rx = re.compile(pattern)
-    while time.monotonic() < end:
-        m = rx.search(path.read_text(errors="replace"))
-        if m:
-            return m
-        if proc is not None and proc.poll() is not None:
-            m = rx.search(path.read_text(errors="replace"))
-            if m:
-                return m
-            break
-        time.sleep(0.05)
-    raise AssertionError(f"{pattern!r} not in {path.name}:\n{path.read_text()[-3000:]}")
 
 
 class RoverTap:
@@ -197,7 +166,9 @@ def test_quad_leads_then_the_rover_one_leader_bumpless(tmp_path):
     t_quad_follow = next(t for r, t in quad if r == "follow")
     handover = t_rover_lead - t_switch
     assert 0 < handover <= 0.3, handover
-    assert t_rover_lead <= t_quad_follow <= t_rover_lead + 0.15
+    # the quad's follow grant trails by one or two of its polls (60–80 ms idle; 160 ms seen
+    # with both cores busy): bounded like the handover itself, the safety checks come below
+    assert t_rover_lead <= t_quad_follow <= t_rover_lead + 0.3
     # never two leaders (the quad's decision at a tick lasts one tick on the SITL)
     end = MISSION_START + 30.0
     ql = [(a, b + TICK_S) for a, b in lead_intervals(quad, end)]

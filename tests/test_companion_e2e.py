@@ -14,20 +14,17 @@ timestamps). The test's Zenoh session sees the companion's cmd_vel directly.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import re
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
-from sitl_mavlink_helpers import free_port, stop
+from sitl_mavlink_helpers import free_port, process, wait_log
 
 from protocols import ros2
 from protocols.mavlink.tlog import TlogReader
@@ -55,31 +52,6 @@ phase_rad = -1.5707963267948966
 trigger = "schedule"
 initial = "quad"
 """
-
-
-@contextlib.contextmanager
-def process(args: list[str], log_path: Path):
-    log = open(log_path, "wb")
-    proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=log,
-                            stderr=subprocess.STDOUT)
-    try:
-        yield proc
-    finally:
-        stop(proc)
-        log.close()
-
-
-def wait_log(path: Path, pattern: str, timeout: float, proc=None) -> re.Match:
-    end = time.monotonic() + timeout
-    rx = re.compile(pattern)
-    while time.monotonic() < end:
-        m = rx.search(path.read_text(errors="replace"))
-        if m:
-            return m
-        if proc is not None and proc.poll() is not None:
-            break
-        time.sleep(0.05)
-    raise AssertionError(f"{pattern!r} not in {path.name}:\n{path.read_text()[-3000:]}")
 
 
 class CmdVelTap:
