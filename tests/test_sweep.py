@@ -65,3 +65,20 @@ def test_feasible_region_connectivity():
     rms = np.array([[1.0, 1.1, 3.0], [3.0, 1.2, 3.0], [3.0, 3.0, 1.05]])
     mask, region = sweep.feasible_region(rms)
     assert mask.sum() == 4 and region.sum() == 3 and not region[2, 2]
+
+
+def test_sweep_benchmark_runs_and_writes_its_numbers(tmp_path):
+    """tools/bench/bench_sweep.py on a tiny grid: it runs, spot-checks, and writes its file."""
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from tools.bench import bench_sweep
+
+    out = tmp_path / "sweep.json"
+    assert bench_sweep.main(["--workers", "1", "--grid", "m_v=5", "c_v=5,10", "--repeats", "1",
+                             "--spot-checks", "2", "--duration", "2", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["runs"] == 2 and doc["spot_check_max_abs_diff"] <= 1e-9
+    assert doc["speedup_vs_scalar"] > 0 and doc["physics_speedup_vs_scalar"] > 1

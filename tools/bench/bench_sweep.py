@@ -26,8 +26,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from companion import scenario  # noqa: E402
 from companion.core.params import WorldParams  # noqa: E402
-from sitl import scenario, sweep, world  # noqa: E402
+from sitl import sweep, world  # noqa: E402
 from tools.reference_world import ScalarWorld  # noqa: E402
 
 
