@@ -210,13 +210,15 @@ def step(state: CoreState, inp: CoreInputs, now_s: float,
     f_follower = np.where(quad_follows[:, None], f_quad, -f_quad)
     pos_f, vel_f = _follower_kinematics(inp, role)
     switched = role != state.role
+    any_switch = bool(switched.any())   # the resets below are built only at a switch
     # 3. leader estimate (restarted at a switch: the follower, and the force's sign, changed)
     meas = estimators.measure(f_follower, pos_f, p.tether, p.estimator)
-    est = estimators.select(switched, estimators.reset(meas, p.estimator), state.est)
+    est = (estimators.select(switched, estimators.reset(meas, p.estimator), state.est)
+           if any_switch else state.est)
     est, leader_pos, leader_vel = estimators.step(est, meas, p.estimator, p.control_dt_s)
     # 4. follower admittance (eqs. 40–41)
     adm_state = state.adm
-    if p.handover == "bumpless":
+    if p.handover == "bumpless" and any_switch:
         # the new follower's reference starts where its command was: the last setpoint for the
         # quad (its autopilot sees no step), the odometry for the velocity-commanded rover
         start_pos = np.where(quad_follows[:, None], state.quad_sp[:, 0:2], pos_f[:, :2])
@@ -234,8 +236,10 @@ def step(state: CoreState, inp: CoreInputs, now_s: float,
     m28_state = state.m28
     quad_leads = role == QUAD_LEADS
     became_leader = switched & quad_leads
-    m28_state = np.where(became_leader[:, None, None],
-                         method28.reset(state.quad_sp[:, 0:2], state.quad_sp[:, 3:5]), m28_state)
+    if any_switch:
+        m28_state = np.where(became_leader[:, None, None],
+                             method28.reset(state.quad_sp[:, 0:2], state.quad_sp[:, 3:5]),
+                             m28_state)
     leader_sp = inp.quad_mission.copy()
     if p.variant == "method_28":
         m28_state = method28.step(m28_state, f_quad[:, :2], inp.quad_mission[:, :2], d.m28)
