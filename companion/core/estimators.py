@@ -28,6 +28,7 @@ Q is filterpy's ``Q_discrete_white_noise``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Literal
 
 import numpy as np
@@ -106,10 +107,13 @@ def _transition(dt_s: float) -> F64:
     return np.array([[1.0, dt_s], [0.0, 1.0]])
 
 
+@functools.lru_cache(maxsize=16)
 def process_noise(ep: EstimatorParams, dt_s: float) -> F64:
-    """Q of the constant-velocity model, filterpy's discrete white-noise acceleration."""
-    return np.asarray(Q_discrete_white_noise(dim=2, dt=dt_s,
-                                             var=ep.kalman_accel_std_m_s2 ** 2))
+    """Q of the constant-velocity model, filterpy's discrete white-noise acceleration
+    (computed once per parameter set and period, not per tick; read-only)."""
+    q = np.asarray(Q_discrete_white_noise(dim=2, dt=dt_s, var=ep.kalman_accel_std_m_s2 ** 2))
+    q.setflags(write=False)
+    return q
 
 
 def reset(pos_est_m: F64, ep: EstimatorParams) -> EstimatorState:
