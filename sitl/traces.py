@@ -28,8 +28,10 @@ Golden traces (``tests/traces/``) are written by :func:`record_golden` from the 
 from __future__ import annotations
 
 import dataclasses
+import enum
 import json
 import math
+import struct
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -43,6 +45,7 @@ from companion.core import roles
 from companion.core.params import WorldParams
 from companion.core.telemetry import RoverOdometry
 from companion.mavlink_state import TelemetryCache, enu_setpoint_to_ned, quad_telemetry
+from protocols import arbiter as arb
 from protocols import ros2
 from protocols import traces as pt
 from protocols.mavlink import modes, setpoints
@@ -86,9 +89,23 @@ class TraceMeta:
     recorded_by: str = ""
     """The command that wrote the trace."""
     notes: str = ""
+    arbiter_file: str = ""
+    """Role-swap traces: the arbiter byte-record file beside the tlog (:class:`ArbiterRecord`);
+    empty for the others."""
+    role_switch_s: float = 0.0
+    """Role-swap traces: the scheduled handover (quad leads -> rover leads) [s]."""
+    loss: float = 0.0
+    """Role-swap traces: drop probability of each message between the rover's Participant
+    and the Arbiter, each way."""
+    loss_seed: int = 0
+    """Seed of the loss draws (``numpy.random.default_rng``)."""
 
     def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True) + "\n"
+        d = dataclasses.asdict(self)
+        if not self.arbiter_file:   # the role-swap keys only where they mean something
+            for k in ("arbiter_file", "role_switch_s", "loss", "loss_seed"):
+                del d[k]
+        return json.dumps(d, indent=2, sort_keys=True) + "\n"
 
     @classmethod
     def from_json(cls, text: str) -> TraceMeta:
@@ -120,6 +137,8 @@ class Trace:
     """All recordings merged in time (:func:`protocols.traces.merge`)."""
     meta: TraceMeta | None
     tlog_stats: CodecStats | None = None
+    arbiter: list[ArbiterRecord] | None = None
+    """Role-swap traces: the arbiter exchange (``meta.arbiter_file`` beside the tlog)."""
 
 
 def read_tlog(path: Path, dialect: Any = None) -> tuple[list[pt.TraceRecord], CodecStats]:
@@ -143,7 +162,10 @@ def load_trace(path: str | Path) -> Trace:
     meta = TraceMeta.from_json(mp.read_text()) if mp.is_file() else None
     if p.is_file():
         recs, stats = read_tlog(p)
-        return Trace(p, recs, meta, stats)
+        arbiter = None
+        if meta is not None and meta.arbiter_file:
+            arbiter = decode_arbiter_records((p.parent / meta.arbiter_file).read_bytes())
+        return Trace(p, recs, meta, stats, arbiter)
     if (p / "metadata.yaml").is_file():
         return Trace(p, read_bag(p), meta)
     if p.is_dir():
@@ -312,17 +334,19 @@ class CompanionReplica:
     def receive(self, frame: Frame, now_s: float) -> None:
         self.cache.receive(frame.msg, frame.header.sysid, frame.header.compid, now_s)
 
-    def tick(self, now_s: float) -> list[bytes]:
+    def tick(self, now_s: float, role: int | None = roles.ROVER_LEADS) -> list[bytes]:
+        """One core step and its setpoint; ``role``: who leads (the arbiter's verdict for the
+        quad in the role-swap traces), None: not granted, no setpoint (the runtime's gap)."""
         t0, t1 = self.meta.setpoint_window_s
         c = self.cache
-        if not (t0 - 1e-9 <= now_s < t1 - 1e-9) or c.attitude is None \
+        if role is None or not (t0 - 1e-9 <= now_s < t1 - 1e-9) or c.attitude is None \
                 or c.local_position is None or c.thrust is None:
             return []
         qx, qy = self.meta.quad_start
         tel = quad_telemetry(c.attitude, c.local_position, c.thrust.value, (qx, qy, 0.0))
         mission = np.array([[qx, qy, self.meta.mission_alt_m, 0.0, 0.0, 0.0, 0.0]])
         inp = cc.CoreInputs(quad=tel, rover=self._rover,
-                            role=np.array([roles.ROVER_LEADS]), quad_mission=mission)
+                            role=np.array([role]), quad_mission=mission)
         out = self.core.step(inp, now_s)
         self.steps += 1
         sp = out.quad_setpoint[0] - np.array([qx, qy, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -351,6 +375,15 @@ _PX4_STREAMS = [  # (msg id, interval µs; -1 = off): keep the per-tick ones, th
 ]
 _AP_STREAMS = [(30, 20000), (32, 20000), (83, 100000), (1, 1e6), (33, 1e6), (85, 500000)]
 
+_PX4_SCRIPT: list[tuple[float, Any]] = [
+    *[(0.02 * (i + 1), _interval(m, us)) for i, (m, us) in enumerate(_PX4_STREAMS)],
+    (0.30, ("param", b"COM_DISARM_LAND", 0.5, _REAL32)),
+    (0.32, ("param", b"MPC_LAND_SPEED", 1.5, _REAL32)),
+    (0.40, _cmd(400, 1.0)),
+    (0.60, _cmd(22, pad=NAN)),
+    (3.20, _cmd(176, 1.0, 6.0, 0.0)),
+    (6.00, _cmd(21, pad=NAN))]
+
 GOLDEN: Mapping[str, tuple[TraceMeta, list[tuple[float, Any]]]] = {
     "px4_takeoff_offboard_land": (
         TraceMeta(personality="px4", seed=0, setpoint_window_s=(3.0, 6.0), mission_alt_m=3.0,
@@ -358,13 +391,24 @@ GOLDEN: Mapping[str, tuple[TraceMeta, list[tuple[float, Any]]]] = {
                   notes="PX4 personality: stream rates, PARAM_SET, arm, NAV_TAKEOFF "
                         "(MIS_TAKEOFF_ALT), setpoints from the companion core, OFFBOARD, "
                         "NAV_LAND, auto-disarm on the ground"),
-        [*[(0.02 * (i + 1), _interval(m, us)) for i, (m, us) in enumerate(_PX4_STREAMS)],
-         (0.30, ("param", b"COM_DISARM_LAND", 0.5, _REAL32)),
-         (0.32, ("param", b"MPC_LAND_SPEED", 1.5, _REAL32)),
-         (0.40, _cmd(400, 1.0)),
-         (0.60, _cmd(22, pad=NAN)),
-         (3.20, _cmd(176, 1.0, 6.0, 0.0)),
-         (6.00, _cmd(21, pad=NAN))]),
+        _PX4_SCRIPT),
+    "px4_role_swap": (
+        TraceMeta(personality="px4", seed=0, setpoint_window_s=(3.0, 6.0), mission_alt_m=3.0,
+                  duration_s=6.5, arbiter_file="px4_role_swap.arb", role_switch_s=4.5,
+                  notes="PX4 personality, the px4_takeoff_offboard_land script to 6.5 s, with "
+                        "the role arbiter: Arbiter + quad Participant in the companion "
+                        "(ArbiterHost), the rover's Participant over a one-tick channel; "
+                        "scheduled handover quad leads -> rover leads at 4.5 s; setpoints "
+                        "follow the quad participant's role (none while it holds)"),
+        _PX4_SCRIPT),
+    "px4_handover_packet_loss": (
+        TraceMeta(personality="px4", seed=0, setpoint_window_s=(3.0, 6.0), mission_alt_m=3.0,
+                  duration_s=6.5, arbiter_file="px4_handover_packet_loss.arb",
+                  role_switch_s=4.5, loss=0.2, loss_seed=11,
+                  notes="as px4_role_swap, with 20 % loss each way between the rover's "
+                        "Participant and the Arbiter (numpy default_rng(loss_seed)); dropped "
+                        "messages are recorded with delivered=0"),
+        _PX4_SCRIPT),
     "ardupilot_guided_takeoff_land": (
         TraceMeta(personality="ardupilot", seed=0, setpoint_window_s=(3.0, 6.0),
                   mission_alt_m=3.0, duration_s=9.0,
@@ -401,23 +445,35 @@ def _script_msgs(mav: Any, action: Any, target: tuple[int, int]) -> list[Any]:
     raise ValueError(f"unknown script action {action!r}")
 
 
-def record_golden(name: str) -> tuple[TraceMeta, bytes | list[Outgoing]]:
-    """Run golden script ``name``: tlog bytes for the MAVLink traces, the rover's samples for
-    the rover trace. Same code, same seed ⇒ same bytes."""
+def record_golden(name: str
+                  ) -> tuple[TraceMeta, bytes | tuple[bytes, bytes] | list[Outgoing]]:
+    """Run golden script ``name``: tlog bytes for the MAVLink traces, (tlog bytes, arbiter
+    record bytes) for the role-swap traces, the rover's samples for the rover trace. Same
+    code, same seed ⇒ same bytes."""
     meta, script = GOLDEN[name]
     meta = dataclasses.replace(meta, recorded_by=f"python tools/make_golden_traces.py {name}")
     if meta.kind == "rover":
         return meta, _record_rover(meta, script)
+    if meta.arbiter_file:
+        rig = ArbiterRig(meta)
+        tlog = _record_mavlink(meta, script, rig)
+        return meta, (tlog, encode_arbiter_records(rig.records))
     return meta, _record_mavlink(meta, script)
 
 
-def _record_mavlink(meta: TraceMeta, script: list[tuple[float, Any]]) -> bytes:
+def _record_mavlink(meta: TraceMeta, script: list[tuple[float, Any]],
+                    rig: ArbiterRig | None = None) -> bytes:
     import io
 
     sink = io.BytesIO()
     tlog = TlogWriter(sink)
     h = SitlHarness(meta)
     comp = CompanionReplica(meta)
+    rng = np.random.default_rng(meta.loss_seed)
+    to_arbiter: list[bytes] = []   # the rover's messages delivered, taken in at the next tick
+
+    def lost() -> bool:
+        return meta.loss > 0.0 and bool(rng.random() < meta.loss)
     cls = FrameClassifier()
     pending = sorted(script, key=lambda a: a[0])
     n_ticks = round(meta.duration_s / meta.tick_s)
@@ -441,6 +497,19 @@ def _record_mavlink(meta: TraceMeta, script: list[tuple[float, Any]]) -> bytes:
                 out(h.receive(fr))
 
         out(h.tick_out())
+        role: int | None = roles.ROVER_LEADS
+        to_rover: list[bytes] = []
+        if rig is not None:   # the companion answers, services its arbiter, then the rover
+            # the arbiter's clock is k·tick (the replay's clock), not the host's accumulated
+            # sum, so the replay reproduces its stamps bit for bit
+            t_arb = k * meta.tick_s
+            role, replies = rig.companion_tick(t_arb, t_us, to_arbiter)
+            to_arbiter = []
+            for b in replies:
+                ok = not lost()
+                rig.records.append(ArbiterRecord(t_us, ARB_TO_ROVER, ok, b))
+                if ok:
+                    to_rover.append(b)
         msgs: list[Any] = []
         if t >= hb_due - 1e-9:
             msgs.append(comp.codec.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
@@ -451,10 +520,158 @@ def _record_mavlink(meta: TraceMeta, script: list[tuple[float, Any]]) -> bytes:
             msgs += _script_msgs(comp.codec.mav, pending.pop(0)[1], meta.autopilot_source)
         for m in msgs:
             send([comp.codec.encode(m)])
-        send(comp.tick(t))
+        send(comp.tick(t, role))
+        if rig is not None:
+            for b in rig.rover_tick(k * meta.tick_s, to_rover):
+                ok = not lost()
+                rig.records.append(ArbiterRecord(t_us, ARB_FROM_ROVER, ok, b))
+                if ok:
+                    to_arbiter.append(b)
         if k < n_ticks:
             h.advance()
     return sink.getvalue()
+
+
+# --- the arbiter exchange of the role-swap traces ---------------------------------------------
+
+ARB_MAGIC = b"SKYARB1\n"
+"""First 8 bytes of an arbiter byte-record file (``.arb``)."""
+_ARB_REC = struct.Struct(">QBBH")
+ARB_FROM_ROVER, ARB_TO_ROVER, ARB_FROM_QUAD, ARB_TO_QUAD = 0, 1, 2, 3
+ARB_STREAMS: Mapping[int, str] = {ARB_FROM_ROVER: "rover->arbiter",
+                                  ARB_TO_ROVER: "arbiter->rover",
+                                  ARB_FROM_QUAD: "quad->arbiter", ARB_TO_QUAD: "arbiter->quad"}
+
+
+@dataclasses.dataclass(frozen=True)
+class ArbiterRecord:
+    """One arbiter message as it left its sender: ``.arb`` file = :data:`ARB_MAGIC`, then per
+    record ``>QBBH`` (Unix time [µs], stream, delivered 0/1, length) and the frame
+    (:func:`protocols.arbiter.encode`). Streams: :data:`ARB_STREAMS`; ``delivered`` is 0 when
+    the lossy channel dropped it (rover streams only; the quad's are in-process)."""
+
+    t_us: int
+    stream: int
+    delivered: bool
+    payload: bytes
+
+
+def encode_arbiter_records(records: Sequence[ArbiterRecord]) -> bytes:
+    out = bytearray(ARB_MAGIC)
+    for r in records:
+        out += _ARB_REC.pack(r.t_us, r.stream, int(r.delivered), len(r.payload)) + r.payload
+    return bytes(out)
+
+
+def decode_arbiter_records(data: bytes) -> list[ArbiterRecord]:
+    if not data.startswith(ARB_MAGIC):
+        raise ValueError("not an arbiter record file (magic)")
+    out, off = [], len(ARB_MAGIC)
+    while off < len(data):
+        if off + _ARB_REC.size > len(data):
+            raise ValueError(f"truncated arbiter record at byte {off}")
+        t_us, stream, ok, n = _ARB_REC.unpack_from(data, off)
+        off += _ARB_REC.size
+        if stream not in ARB_STREAMS or ok > 1 or off + n > len(data):
+            raise ValueError(f"bad arbiter record at byte {off - _ARB_REC.size}")
+        out.append(ArbiterRecord(t_us, stream, bool(ok), bytes(data[off:off + n])))
+        off += n
+    return out
+
+
+def observe_arbiter(r: ArbiterRecord) -> pt.Observed:
+    """An arbiter record for :func:`protocols.traces.compare`: kind ``"<stream> <Message>"``,
+    every field of the decoded message (enums by name)."""
+    msg = arb.decode(r.payload)
+    fields = []
+    for f in dataclasses.fields(msg):
+        v = getattr(msg, f.name)
+        fields.append((f.name, v.name if isinstance(v, enum.Enum) else v))
+    return pt.Observed(r.t_us * 1000, f"{ARB_STREAMS[r.stream]} {type(msg).__name__}",
+                       r.payload, tuple(fields))
+
+
+class _TappedParticipant(arb.Participant):
+    """The quad's participant, recording what it exchanges with the in-process arbiter."""
+
+    def __init__(self, rig: ArbiterRig, params: arb.ArbiterParams) -> None:
+        super().__init__(arb.Side.QUAD, params)
+        self._rig = rig
+
+    def next_messages(self, now: float) -> list[arb.Message]:
+        msgs = super().next_messages(now)
+        for m in msgs:
+            self._rig.records.append(ArbiterRecord(self._rig.t_us, ARB_FROM_QUAD, True,
+                                                   arb.encode(m)))
+        return msgs
+
+    def receive(self, msg: arb.Message | arb.EpochTag, now: float) -> None:
+        self._rig.records.append(ArbiterRecord(self._rig.t_us, ARB_TO_QUAD, True,
+                                               arb.encode(msg)))
+        super().receive(msg, now)
+
+
+def role_swap_scenario(meta: TraceMeta) -> Any:
+    """The scenario the companion's :class:`~companion.arbiter_link.ArbiterHost` runs: quad
+    first, one scheduled switch at ``meta.role_switch_s`` (only its roles matter here)."""
+    from companion import scenario as scn
+
+    circle = {"kind": "circle", "center_m": [0.0, 0.0], "radius_m": 1.0, "period_s": 20.0,
+              "phase_rad": 0.0}
+    return scn.from_mapping({
+        "name": "golden-role-swap", "duration_s": meta.duration_s,
+        "quad_altitude_m": meta.mission_alt_m, "quad_path": circle, "rover_path": circle,
+        "roles": {"trigger": "schedule", "initial": "quad",
+                  "switch_times_s": [meta.role_switch_s]}})
+
+
+class ArbiterRig:
+    """The arbiter exchange on the manual clock: the companion's
+    :class:`~companion.arbiter_link.ArbiterHost` (Arbiter + the quad's Participant, its
+    messages tapped) and :class:`~companion.arbiter_link.ArbiterRoles`, and the rover's
+    :class:`~protocols.arbiter.Participant`, exchanging bytes. Both run on the simulated
+    clock (the companion's ArbiterHost runs on the autopilot's clock, which is the simulated
+    clock in lockstep). Mission time = simulated time. The rover side is the bare
+    Participant (the rover stays parked: the quad-side traces carry no rover odometry)."""
+
+    def __init__(self, meta: TraceMeta) -> None:
+        from companion.arbiter_link import ArbiterHost, ArbiterRoles
+        from companion.mission import Mission
+
+        self.records: list[ArbiterRecord] = []
+        self.t_us = 0
+        self._now = 0.0
+        self.host = ArbiterHost(Mission(role_swap_scenario(meta)))
+        self.host.quad = _TappedParticipant(self, self.host.params)
+        self.roles = ArbiterRoles(self.host, None, lambda: self._now)
+        self.rover = arb.Participant(arb.Side.ROVER, self.host.params)
+        self.role_log: list[tuple[float, int | None, arb.Role]] = []
+        """(t, quad's role code, rover's role) per tick."""
+
+    def companion_tick(self, t: float, t_us: int, requests: Sequence[bytes]
+                       ) -> tuple[int | None, list[bytes]]:
+        """The rover's messages received since the last tick, answered; then the
+        companion's tick (schedule, deadlines, the quad's poll). Returns (the quad's role
+        code, the replies to the rover)."""
+        self._now, self.t_us = t, t_us
+        replies: list[bytes] = []
+        for q in requests:
+            replies += self.host.answer(q, t)
+        return self.roles.role(t, None), replies
+
+    def rover_tick(self, t: float, replies: Sequence[bytes]) -> list[bytes]:
+        """The rover's tick: replies received, deadlines, what it sends (before sending)."""
+        for b in replies:
+            self.rover.receive_bytes(b, t)
+        self.rover.handle_deadline(t)
+        out = self.rover.bytes_to_send(t)
+        self.role_log.append((t, arbiter_role_code(self.host.role(t)), self.rover.role(t)))
+        return out
+
+
+def arbiter_role_code(role: arb.Role) -> int | None:
+    from companion.arbiter_link import ROLE_OF
+    return ROLE_OF[role]
 
 
 def _record_rover(meta: TraceMeta, script: list[tuple[float, Any]]) -> list[Outgoing]:
@@ -478,7 +695,11 @@ def write_golden(name: str, directory: Path) -> Path:
 
     meta, data = record_golden(name)
     directory.mkdir(parents=True, exist_ok=True)
-    if isinstance(data, bytes):
+    if isinstance(data, tuple):
+        path = directory / f"{name}.tlog"
+        path.write_bytes(data[0])
+        (directory / meta.arbiter_file).write_bytes(data[1])
+    elif isinstance(data, bytes):
         path = directory / f"{name}.tlog"
         path.write_bytes(data)
     else:
@@ -587,12 +808,101 @@ def replay(trace: Trace, against: Against = "sitl", *, float_tol: float = 0.0,
         expected, produced, n_in = _replay_rover(trace.records, meta)
         diff = pt.compare(expected, produced, float_tol=float_tol)
         return ReplayResult(diff, against, produced, expected, skipped, n_in)
-    if against == "sitl":
+    if meta.arbiter_file:
+        if trace.arbiter is None:
+            raise ValueError(f"{trace.path}: role-swap trace without its {meta.arbiter_file}")
+        expected, produced, n_in, skipped = _replay_role_swap(trace, meta, against)
+    elif against == "sitl":
         expected, produced, n_in, _ = replay_sitl(trace.records, meta)
     else:
         expected, produced, n_in, skipped = _replay_companion(trace.records, meta)
     diff = pt.compare(expected, produced, float_tol=float_tol)
     return ReplayResult(diff, against, produced, expected, skipped, n_in)
+
+
+def _by_time(obs: Sequence[pt.Observed]) -> list[pt.Observed]:
+    # within one tick the MAVLink and arbiter sides interleave differently in the recorder
+    # and the replay: compare in (time, kind) order (stable, so each kind keeps its order)
+    return sorted(obs, key=lambda o: (o.t_ns, o.kind))
+
+
+def _replay_role_swap(trace: Trace, meta: TraceMeta, against: Against
+                      ) -> tuple[list[pt.Observed], list[pt.Observed], int, Counter[str]]:
+    """A role-swap trace. ``sitl``: the MAVLink side against the SITL, plus the rover's
+    Participant fed the replies that got through (at their tick) against its recorded
+    messages. ``companion``: the companion replica with the ArbiterHost, fed the autopilot's
+    frames and the rover's messages that got through (at the tick after they were sent),
+    against its recorded setpoints and every arbiter message of the companion process (to
+    the rover, and the in-process quad exchange)."""
+    assert trace.arbiter is not None
+    recs = trace.arbiter
+    skipped: Counter[str] = Counter()
+    if against == "sitl":
+        expected, produced, n_in, _ = replay_sitl(trace.records, meta)
+        rig = ArbiterRig(meta)
+        delivered = [r for r in recs if r.stream == ARB_TO_ROVER and r.delivered]
+        end_us = max((r.t_us for r in recs), default=meta.epoch_us)
+        tick_us = round(meta.tick_s * 1e6)
+        i, k = 0, 0
+        while True:
+            t_us = meta.epoch_us + k * tick_us
+            got = []
+            while i < len(delivered) and delivered[i].t_us <= t_us:
+                got.append(delivered[i].payload)
+                i += 1
+            n_in += len(got)
+            produced += [observe_arbiter(ArbiterRecord(t_us, ARB_FROM_ROVER, True, b))
+                         for b in rig.rover_tick(k * meta.tick_s, got)]
+            if t_us >= end_us:
+                break
+            k += 1
+        expected += [observe_arbiter(r) for r in recs if r.stream == ARB_FROM_ROVER]
+        skipped.update(observe_arbiter(r).kind for r in recs if r.stream != ARB_FROM_ROVER)
+        return _by_time(expected), _by_time(produced), n_in, skipped
+    rep = CompanionReplica(meta)
+    rig = ArbiterRig(meta)
+    cls = FrameClassifier()
+    frames = [r for r in trace.records if r.is_frame]
+    inbound = [r for r in frames if r.source == meta.autopilot_source]
+    ours = [r for r in frames if r.source == meta.companion_source]
+    expected = [pt.observe_record(r) for r in ours if r.kind in rep.PRODUCES]
+    expected += [observe_arbiter(r) for r in recs if r.stream != ARB_FROM_ROVER]
+    skipped = Counter(r.kind for r in ours if r.kind not in rep.PRODUCES)
+    requests = [r for r in recs if r.stream == ARB_FROM_ROVER and r.delivered]
+    end_ns = max([r.t_ns for r in frames] + [r.t_us * 1000 for r in recs])
+    tick_ns = round(meta.tick_s * 1e9)
+    scripted = [r for r in ours if r.kind not in rep.PRODUCES]
+    produced = []
+    i, j, q, k = 0, 0, 0, 0
+    n_in = 0
+    while True:
+        t_ns = meta.epoch_ns + k * tick_ns
+        t_s = k * meta.tick_s
+        while i < len(inbound) and inbound[i].t_ns < t_ns + tick_ns:
+            item = inbound[i].item
+            assert isinstance(item, Frame)
+            rep.receive(item, t_s)
+            i += 1
+        got = []
+        while q < len(requests) and requests[q].t_us * 1000 < t_ns:
+            got.append(requests[q].payload)
+            q += 1
+        n_in += len(got)
+        mark = len(rig.records)
+        role, replies = rig.companion_tick(t_s, t_ns // 1000, got)
+        produced += [observe_arbiter(r) for r in rig.records[mark:]]
+        produced += [observe_arbiter(ArbiterRecord(t_ns // 1000, ARB_TO_ROVER, True, b))
+                     for b in replies]
+        while j < len(scripted) and scripted[j].t_ns < t_ns + tick_ns:
+            item = scripted[j].item
+            assert isinstance(item, Frame)
+            rep.codec.encode(item.msg)
+            j += 1
+        produced += _frames_of(rep.tick(t_s, role), t_ns, cls)
+        if t_ns >= end_ns:
+            break
+        k += 1
+    return _by_time(expected), _by_time(produced), i + n_in, skipped
 
 
 def _replay_companion(records: Sequence[pt.TraceRecord], meta: TraceMeta
@@ -799,9 +1109,13 @@ def conformance_markdown(rows: Sequence[ConformanceRow]) -> str:
 
 
 __all__ = [
+    "ARB_MAGIC",
+    "ARB_STREAMS",
     "GOLDEN",
     "GOLDEN_EPOCH_US",
     "KNOWN_DIFFERENCES",
+    "ArbiterRecord",
+    "ArbiterRig",
     "CompanionReplica",
     "ConformanceRow",
     "ReplayResult",
@@ -811,10 +1125,13 @@ __all__ = [
     "TraceMeta",
     "conformance",
     "conformance_markdown",
+    "decode_arbiter_records",
+    "encode_arbiter_records",
     "encode_setpoint",
     "guess_meta",
     "load_trace",
     "meta_path",
+    "observe_arbiter",
     "read_bag",
     "read_tlog",
     "record_golden",

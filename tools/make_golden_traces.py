@@ -4,7 +4,9 @@
     python tools/make_golden_traces.py NAME ...   # some
 
 Each trace is recorded by :func:`sitl.traces.record_golden` on a manual clock with the seed in
-its ``.meta.json``; running this twice gives byte-identical files (the tests check that).
+its ``.meta.json`` (and, for the role-swap traces, the arbiter exchange in ``NAME.arb`` with
+the lossy channel's ``loss_seed``); running this twice gives byte-identical files (the tests
+check that). The seeds are printed.
 """
 
 from __future__ import annotations
@@ -27,7 +29,13 @@ def main(argv: list[str]) -> int:
         path = traces.write_golden(name, OUT)
         size = (sum(f.stat().st_size for f in path.rglob("*")) if path.is_dir()
                 else path.stat().st_size)
-        print(f"{path.relative_to(OUT.parents[1])}: {size} bytes")
+        meta = traces.GOLDEN[name][0]
+        line = f"{path.relative_to(OUT.parents[1])}: {size} bytes, seed {meta.seed}"
+        if meta.arbiter_file:
+            arb = OUT / meta.arbiter_file
+            line += (f"; {arb.relative_to(OUT.parents[1])}: {arb.stat().st_size} bytes, "
+                     f"loss {meta.loss:.0%} (loss seed {meta.loss_seed})")
+        print(line)
     return 0
 
 
