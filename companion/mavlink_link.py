@@ -30,7 +30,6 @@ at a time (the codec is reset at each boundary: reliability.md §0.6).
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import socket
@@ -42,10 +41,11 @@ from pymavlink.dialects.v20 import common as mav
 from companion.mavlink_state import TelemetryCache, enu_setpoint_to_ned
 from companion.supervisor import Intent
 from protocols.errors import LocalProtocolError
-from protocols.mavlink import modes, setpoints
+from protocols.mavlink import modes, setpoints, urls
 from protocols.mavlink.codec import Codec, Frame
 from protocols.mavlink.commands import CommandOutcome, CommandResult, CommandSender
 from protocols.mavlink.tlog import TlogWriter
+from protocols.mavlink.urls import MavlinkUrl
 
 log = logging.getLogger("skyleash.companion.mavlink")
 
@@ -62,32 +62,13 @@ POSITION_YAW_MASK = setpoints.type_mask(position=True, yaw=True)   # 2552, MAVSD
 POSITION_MASK = setpoints.type_mask(position=True)                 # 3576
 
 
-@dataclasses.dataclass(frozen=True)
-class MavlinkUrl:
-    kind: str
-    host: str
-    port: int
-
-    def __str__(self) -> str:
-        return f"{self.kind}:{self.host}:{self.port}"
+COMPANION_URL_KINDS = ("udpin", "udpout", "tcp")
 
 
 def parse_url(url: str) -> MavlinkUrl:
     """``udpin:HOST:PORT`` | ``udpout:HOST:PORT`` | ``tcp:HOST:PORT`` (``://`` also accepted);
     raises ValueError saying what is wrong."""
-    s = url.replace("://", ":", 1)
-    parts = s.rsplit(":", 2)
-    if len(parts) != 3 or parts[0] not in ("udpin", "udpout", "tcp"):
-        raise ValueError(f"bad MAVLink URL {url!r}: expected udpin:HOST:PORT, "
-                         "udpout:HOST:PORT or tcp:HOST:PORT")
-    kind, host, port_s = parts
-    try:
-        port = int(port_s)
-    except ValueError:
-        raise ValueError(f"bad port in MAVLink URL {url!r}") from None
-    if not 0 < port < 65536:
-        raise ValueError(f"port out of range in MAVLink URL {url!r}")
-    return MavlinkUrl(kind, host or "127.0.0.1", port)
+    return urls.parse_url(url, COMPANION_URL_KINDS)
 
 
 def intent_commands(intent: Intent, autopilot: modes.AutopilotName, *, armed: bool,

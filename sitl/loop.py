@@ -28,6 +28,7 @@ from companion.core import roles
 from companion.core import rover as rover_ctl
 from companion.core.model import F64
 from companion.core.params import ParameterError, WorldParams, replace_dotted
+from companion.mission import WORLD_ONLY
 from sitl import rover, sense, world
 
 N_NOISE_QUAD = 13   # att 3, rates 3, pos 3, vel 3, thrust 1
@@ -93,7 +94,6 @@ def apply_overrides(wp: WorldParams, cp: cc.CoreParams,
     """Dotted ``KEY=VALUE`` overrides: ``world.*`` / ``core.*`` explicitly, the shared sections
     on both, world-only sections (``noise``, ``wind``, ``motor``, ``lqr``, ``physics_dt_s``) on
     the world, everything else on the core (``admittance.mass_kg``, ``variant``, …)."""
-    world_only = {"noise", "wind", "motor", "lqr", "physics_dt_s"}
     for key, value in overrides.items():
         head = key.split(".", 1)[0]
         if head == "world":
@@ -102,7 +102,7 @@ def apply_overrides(wp: WorldParams, cp: cc.CoreParams,
             cp = replace_dotted(cp, key.split(".", 1)[1], value)
         elif head in SHARED_SECTIONS:
             wp, cp = replace_dotted(wp, key, value), replace_dotted(cp, key, value)
-        elif head in world_only:
+        elif head in WORLD_ONLY:
             wp = replace_dotted(wp, key, value)
         else:
             cp = replace_dotted(cp, key, value)

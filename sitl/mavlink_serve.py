@@ -38,6 +38,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any, BinaryIO
 
+from protocols.mavlink import urls
 from protocols.mavlink.codec import Codec, Frame
 from protocols.mavlink.tlog import TlogWriter
 from sitl.host import WorldHost
@@ -54,32 +55,14 @@ class ExitStatus(enum.Enum):
     INTERRUPTED = "interrupted"
 
 
-@dataclasses.dataclass(frozen=True)
-class Endpoint:
-    kind: str
-    host: str
-    port: int
-
-    def __str__(self) -> str:
-        return f"{self.kind}:{self.host}:{self.port}"
+Endpoint = urls.MavlinkUrl
+SITL_URL_KINDS = ("udpout", "udpin", "tcpin")
 
 
 def parse_endpoint(url: str) -> Endpoint:
     """``udpout:HOST:PORT`` / ``udpin:HOST:PORT`` / ``tcpin:HOST:PORT`` (also with ``://``);
     an empty HOST means 127.0.0.1. Raises ValueError with the reason."""
-    s = url.replace("://", ":", 1)
-    parts = s.split(":")
-    if len(parts) != 3 or parts[0] not in ("udpout", "udpin", "tcpin"):
-        raise ValueError(f"bad MAVLink endpoint {url!r}: expected udpout:HOST:PORT, "
-                         "udpin:HOST:PORT or tcpin:HOST:PORT")
-    kind, host, port_s = parts
-    try:
-        port = int(port_s)
-    except ValueError:
-        raise ValueError(f"bad port in {url!r}") from None
-    if not 0 < port < 65536:
-        raise ValueError(f"port out of range in {url!r}")
-    return Endpoint(kind, host or "127.0.0.1", port)
+    return urls.parse_url(url, SITL_URL_KINDS)
 
 
 class _Link:

@@ -158,12 +158,11 @@ def _progress(log: Path, wall0: float, mission_start_s: float, stream: TextIO) -
 
 
 def _split_overrides(overrides: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-    world_only = {"noise", "wind", "motor", "lqr", "physics_dt_s", "world"}
     shared = set(loop.SHARED_SECTIONS)
     w, c = {}, {}
     for k, v in overrides.items():
         head = k.split(".", 1)[0]
-        if head in world_only:
+        if head in mi.WORLD_ONLY:
             w[k] = v
         elif head in shared:
             w[k], c[k] = v, v
