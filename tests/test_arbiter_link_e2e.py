@@ -166,9 +166,11 @@ def test_quad_leads_then_the_rover_one_leader_bumpless(tmp_path):
     t_quad_follow = next(t for r, t in quad if r == "follow")
     handover = t_rover_lead - t_switch
     assert 0 < handover <= 0.3, handover
-    # the quad's follow grant trails by one or two of its polls (60–80 ms idle; 160 ms seen
-    # with both cores busy): bounded like the handover itself, the safety checks come below
-    assert t_rover_lead <= t_quad_follow <= t_rover_lead + 0.3
+    # the quad's follow grant comes from the arbiter host in its own process: it may be logged
+    # a tick before the rover logs the lead reply it polled for (20 ms seen in CI), or trail it
+    # by one or two of its polls (60–80 ms idle; 160 ms with both cores busy). Either order is
+    # safe -- what must hold, never two leaders, is checked below
+    assert t_switch < t_quad_follow and abs(t_quad_follow - t_rover_lead) <= 0.3
     # never two leaders (the quad's decision at a tick lasts one tick on the SITL)
     end = MISSION_START + 30.0
     ql = [(a, b + TICK_S) for a, b in lead_intervals(quad, end)]
@@ -196,7 +198,7 @@ def test_quad_leads_then_the_rover_one_leader_bumpless(tmp_path):
     jump = max(math.hypot(b.x - a.x, b.y - a.y) for a, b in near)
     assert jump < 0.05, f"reference jump {jump:.3f} m"
     print(f"\nhandover: rover leads {1e3 * handover:.0f} ms after the switch (sim), quad "
-          f"follows {1e3 * (t_quad_follow - t_rover_lead):.0f} ms later; largest reference "
+          f"follows {1e3 * (t_quad_follow - t_rover_lead):+.0f} ms from it; largest reference "
           f"step near the switch {1e3 * jump:.1f} mm; rover path RMS {rms:.3f} m; "
           f"{wall:.1f} s wall")
 
