@@ -38,6 +38,12 @@ class Truth:
     """(3,) [m] ENU."""
 
 
+GROUND_CHECK_ABOVE_M = 1.0
+"""Above this height [m] the quad cannot reach the ground plane within one tick, so
+:meth:`WorldHost.advance` integrates the tick in one compiled call; below it, step by step
+with the ground clamp after each step."""
+
+
 class WorldHost:
     """One vehicle pair in a world, stepped on demand (module docstring)."""
 
@@ -73,15 +79,23 @@ class WorldHost:
         n = round(dt_s / dt_p)
         if n < 1 or abs(n * dt_p - dt_s) > 1e-9:
             raise ValueError(f"advance({dt_s}) is not a whole number of {dt_p} s physics steps")
+        self._telemetry = None
         wind = np.zeros((1, 3))
+        u = world.Inputs(setpoint=self.setpoint[None].copy(),
+                         rover_cmd=self.rover_cmd[None].copy(), wind_m_s=wind)
+        if (self._wind is None and self.motors_on
+                and not (self.ground_contact and self.x[0, m.Z] < GROUND_CHECK_ABOVE_M)):
+            # nothing to do between the physics steps: one call of the compiled kernel
+            # (the same numbers as n single steps, bit for bit)
+            self.x = world.advance(self.model, self.x, u, n, dt_p)
+            self.t_s += n * dt_p
+            return
         for _ in range(n):
             if self._wind is not None:
                 self._gust = world.wind_gust_update(self._gust, dt_p, self.model,
                                                     self._wind.next())
-                wind = world.wind_vector(self._gust, self.model)
-            u = world.Inputs(setpoint=self.setpoint[None].copy(),
-                             rover_cmd=self.rover_cmd[None].copy(), wind_m_s=wind)
-            self.x = world.step(self.x, u, dt_p, self.model)
+                u = dataclasses.replace(u, wind_m_s=world.wind_vector(self._gust, self.model))
+            self.x = world.advance(self.model, self.x, u, 1, dt_p)
             if not self.motors_on:
                 self._rotors_stopped(dt_p)
             elif self.ground_contact and self.x[0, m.Z] < 0.0:
@@ -128,13 +142,19 @@ class WorldHost:
         self.motors_on = on
 
     def telemetry(self) -> tuple[QuadTelemetry, RoverOdometry]:
-        """What the autopilot and the rover would report now (with the configured noise)."""
-        draws = self._noise.next() if self._noise is not None else None
-        q = sense.quad_telemetry(self.x, self.setpoint[None], self.model,
-                                 None if draws is None else draws[:, :N_NOISE_QUAD])
-        r = sense.rover_telemetry(self.x, self.model,
-                                  None if draws is None else draws[:, N_NOISE_QUAD:])
-        return q, r
+        """What the autopilot and the rover would report now (with the configured noise):
+        computed once per world state — the MAVLink side and the rover node of one tick see
+        the same sample, drawn once, as :func:`sitl.loop.run` draws it once per tick."""
+        if self._telemetry is None:
+            draws = self._noise.next() if self._noise is not None else None
+            q = sense.quad_telemetry(self.x, self.setpoint[None], self.model,
+                                     None if draws is None else draws[:, :N_NOISE_QUAD])
+            r = sense.rover_telemetry(self.x, self.model,
+                                      None if draws is None else draws[:, N_NOISE_QUAD:])
+            self._telemetry = (q, r)
+        return self._telemetry
+
+    _telemetry: tuple[QuadTelemetry, RoverOdometry] | None = None
 
     def truth(self) -> Truth:
         f = world.tether_force_on_quad_n(self.x, self.model)[0]
