@@ -13,7 +13,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-SUBCOMMANDS = ("experiment", "sweep", "serve", "run", "replay", "rover")
+SUBCOMMANDS = ("experiment", "sweep", "serve", "run", "replay", "rover", "chaos", "router")
 
 
 def build_parser() -> argparse.ArgumentParser:
