@@ -79,7 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="circle", metavar="FILE.toml|NAME",
                    help="mission: the quad's path and altitude, the role triggers, parameters")
     p.add_argument("--params", default=None, metavar="FILE.toml",
-                   help="core parameter overrides (dotted keys, as --param of skyleash-sitl)")
+                   help="core parameter overrides (dotted keys, as --param of skyleash-sitl)"
+                   "; a [gate] table sets the semantic gate's envelope (protocols/gate.py)")
     p.add_argument("--roles", choices=("arbiter", "scenario"), default="arbiter",
                    help="who leads: the role arbiter (hosted here as a Zenoh queryable on "
                    "<namespace>/arbiter; the rover runs the other participant), or the "
@@ -104,6 +105,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "or a signal)")
     p.add_argument("--record", default=None, metavar="FILE.tlog",
                    help="record the MAVLink traffic in and out as a .tlog")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing with the 32-byte key in FILE (32 raw bytes or 64 hex "
+                   "characters, mode 600); timestamps persisted in FILE.timestamp. Off by "
+                   "default: unsigned frames (but RADIO_STATUS) and MAVLink 1 are then refused")
+    p.add_argument("--signing-link-id", type=int, default=0, metavar="N",
+                   help="the link id of our signed frames (0..255)")
     p.add_argument("--log-level", default="INFO",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
     return p
@@ -127,6 +134,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from companion.runtime import Runtime, RuntimeConfig
     from companion.supervisor import Supervisor, SupervisorConfig
     from protocols.errors import LocalProtocolError
+    from protocols.gate import Envelope
     from protocols.zenoh_keys import RoverTopics, rover_keys
 
     try:
@@ -134,8 +142,11 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         m = mi.load(args.scenario)
         cp = cc.CoreParams(control_dt_s=1.0 / args.rate)
         cp = mi.apply_core_overrides(cp, m.params)
+        envelope = mi.envelope_overrides(Envelope(), m.params)
         if args.params:
-            cp = mi.apply_core_overrides(cp, mi.load_params_file(args.params))
+            extra = mi.load_params_file(args.params)
+            cp = mi.apply_core_overrides(cp, extra)
+            envelope = mi.envelope_overrides(envelope, extra)
         topics = RoverTopics(namespace=args.namespace, cmd_vel=args.cmd_vel_topic,
                              cmd_vel_type=CMD_VEL_TYPES[args.cmd_vel_type], odom=args.odom_topic)
         keys = rover_keys(args.key_style, topics, domain_id=args.domain_id)
@@ -144,13 +155,19 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             zopts = dataclasses.replace(zopts, connect=(*zopts.connect, args.zenoh))
         zconf = zenoh_config.build_config(zopts, [DEFAULT_ZENOH_LISTEN])
         core = cc.CompanionCore(cp)
+        signing = None
+        if args.signing_key is not None:
+            from companion.mavlink_signing import LinkSigning
+            signing = LinkSigning.from_key_file(args.signing_key, link_id=args.signing_link_id,
+                                                name=f"MAVLink {url}")
     except (ValueError, ParameterError, LocalProtocolError) as e:
         parser.exit(2, f"skyleash-companion: error: {e}\n")
     ap = args.autopilot
     sup_cfg = SupervisorConfig(takeoff_alt_m=args.takeoff)
     record = open(args.record, "wb") if args.record else None
     mav = MavlinkLink(url, autopilot=ap, sysid=args.sysid, target_system=args.target_system,
-                      rate_hz=args.rate, hold_mode=args.hold_mode, record=record)
+                      rate_hz=args.rate, hold_mode=args.hold_mode, record=record,
+                      signing=signing)
     log = logging.getLogger("skyleash.companion")
     try:
         try:
@@ -189,7 +206,8 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                      RuntimeConfig(rate_hz=args.rate, lockstep=args.lockstep,
                                    duration_s=args.duration, takeoff_alt_m=args.takeoff,
                                    origin_enu_m=args.origin,
-                                   mission_start_s=args.mission_start))
+                                   mission_start_s=args.mission_start,
+                                   envelope=envelope))
 
         def on_signal(signum: int, frame: Any) -> None:
             rt.stop_requested, rt.stop_reason = True, signal.Signals(signum).name
@@ -209,6 +227,9 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             rover.close()
             mav.close()
     finally:
+        if signing is not None:
+            signing.close()
+            log.info("event=signing %s", signing.summary())
         if record is not None:
             record.close()
 

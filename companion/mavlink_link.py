@@ -38,6 +38,7 @@ from typing import Any, BinaryIO
 
 from pymavlink.dialects.v20 import common as mav
 
+from companion.mavlink_signing import LinkSigning
 from companion.mavlink_state import TelemetryCache, enu_setpoint_to_ned
 from companion.supervisor import Intent
 from protocols.errors import LocalProtocolError
@@ -140,8 +141,10 @@ class MavlinkLink:
     def __init__(self, url: MavlinkUrl, *, autopilot: str = "auto", sysid: int = 1,
                  compid: int = mav.MAV_COMP_ID_ONBOARD_COMPUTER, target_system: int = 1,
                  rate_hz: float = 50.0, hold_mode: str | None = None,
-                 record: BinaryIO | None = None) -> None:
+                 record: BinaryIO | None = None, signing: LinkSigning | None = None) -> None:
         self.url = url
+        self.signing = signing
+        """MAVLink 2 signing (None: off): outgoing frames signed, incoming checked."""
         self.codec = Codec(sysid, compid)
         self.cache = TelemetryCache(target_system=target_system, autopilot=autopilot)
         self.commands = CommandSender(own_system=sysid, own_component=compid,
@@ -242,6 +245,8 @@ class MavlinkLink:
         return n
 
     def _on_frame(self, fr: Frame, now: float) -> None:
+        if self.signing is not None and not self.signing.accept(fr):
+            return   # refused (counted and logged there); not recorded, not acted on
         if self._tlog is not None:
             self._tlog.write(int(time.time() * 1e6), fr.raw)
         msg = fr.msg
@@ -266,6 +271,8 @@ class MavlinkLink:
 
     def _send(self, msg: Any) -> None:
         raw = self.codec.encode(msg)
+        if self.signing is not None:
+            raw = self.signing.sign(raw)
         if self._tlog is not None:
             self._tlog.write(int(time.time() * 1e6), raw)
         s = self._sock

@@ -36,11 +36,14 @@ import signal
 import socket
 import time
 from collections.abc import Callable, Sequence
-from typing import Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 from protocols.mavlink import urls
 from protocols.mavlink.codec import Codec, Frame
 from protocols.mavlink.tlog import TlogWriter
+
+if TYPE_CHECKING:
+    from companion.mavlink_signing import LinkSigning
 from sitl.host import WorldHost
 from sitl.mavlink_autopilot import MavlinkAutopilot, TruthSample
 
@@ -225,7 +228,8 @@ class Server:
     def __init__(self, host: WorldHost, autopilot: MavlinkAutopilot, endpoints: Sequence[Endpoint],
                  *, tick_dt_s: float = 0.02, lockstep: bool = False, speedup: float = 1.0,
                  lockstep_timeout_s: float = 1.0, record: BinaryIO | None = None,
-                 tickers: Sequence[Callable[[float], object]] = ()) -> None:
+                 tickers: Sequence[Callable[[float], object]] = (),
+                 signing: LinkSigning | None = None) -> None:
         if speedup <= 0:
             raise ValueError("speedup must be > 0")
         self.host, self.ap = host, autopilot
@@ -236,6 +240,8 @@ class Server:
         self.lockstep_timeout_s = lockstep_timeout_s
         self._record = TlogWriter(record) if record is not None else None
         self._tickers = list(tickers)
+        self.signing = signing
+        """MAVLink 2 signing on every link (None: off): out signed, in checked first."""
         self._codec = Codec(autopilot.sysid, autopilot.compid)
         self.stats = ServeStats()
         self.links: list[_Link] = []
@@ -288,6 +294,8 @@ class Server:
     def _send(self, msgs: Sequence[Any]) -> None:
         for msg in msgs:
             raw = self._codec.encode(msg)
+            if self.signing is not None:
+                raw = self.signing.sign(raw)
             for link in self.links:
                 link.send(raw)
             if self._record is not None:
@@ -299,6 +307,8 @@ class Server:
         for key, _ in self._sel.select(max(0.0, timeout)):
             link: _Link = key.data
             for fr in link.readable(key.fileobj):  # type: ignore[arg-type]
+                if self.signing is not None and not self.signing.accept(fr):
+                    continue   # refused (counted, logged once a second per kind)
                 self.stats.rx += 1
                 if self._record is not None:
                     self._record.write(int(time.time() * 1e6), fr.raw)
@@ -404,7 +414,13 @@ class Server:
         return (f"{st.sim_s:.2f} s simulated in {st.wall_s:.2f} s wall (real-time factor "
                 f"{rtf:.2f}); {st.ticks} ticks, {st.overruns} overruns, rx {st.rx}, tx {st.tx}, "
                 f"bad frames {bad}, lockstep timeouts {st.lockstep_timeouts}, refusals "
-                f"{sum(refused.values())} {refused}")
+                f"{sum(refused.values())} {refused}" + self._signing_summary())
+
+    def _signing_summary(self) -> str:
+        if self.signing is None:
+            return ""
+        n = sum(v for k, v in self.ap.stats.items() if k.startswith("setpoint:"))
+        return f"; setpoints accepted {n}; signing: {self.signing.summary()}"
 
 
 __all__ = ["Endpoint", "ExitStatus", "ServeStats", "Server", "open_link", "parse_endpoint"]
