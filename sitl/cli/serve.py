@@ -50,14 +50,6 @@ def add_parser(sub: Any) -> None:
                    "quad.aero_drag_n_s2_m2=0.05, noise.position_m=0.02) or autopilot "
                    "parameter (e.g. COM_OF_LOSS_T=0.5); repeatable")
     p.add_argument("--seed", type=int, default=0, help="seed of sensor noise and gusts")
-    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                   help="inject a fault (sitl/faults.py; docs/sitl-mavlink.md): "
-                   "sensor@T+D:ch=attitude|position|velocity|thrust,mode=off|stuck|nan|bias|"
-                   "delay[,bias=X/Y/Z][,delay=S], gust@T+D:speed=V,dir=DEG, "
-                   "gusts@T+D:n=N[,speed=3-8,dur=1-3], slack@T+D[:dl=M], snag@T+D[:dl=M,k=F]; "
-                   "T on the simulated clock [s]; repeatable")
-    p.add_argument("--fault-seed", type=int, default=None, metavar="N",
-                   help="seed of random fault schedules (gusts@…); default --seed")
     p.add_argument("--truth-rate", type=float, default=10.0, metavar="HZ",
                    help="SITL-only ground truth (DEBUG_VECT / NAMED_VALUE_FLOAT); 0 = off")
     p.add_argument("--quad-start", type=lambda s: _xy(s, 2), default=[0.0, 0.0],
@@ -115,13 +107,6 @@ def run(args: argparse.Namespace) -> int:
         overrides = scenario.parse_overrides(args.param)
         ap_over = {k: float(v) for k, v in overrides.items() if k in PARAMS[args.autopilot]}
         world_over = {k: v for k, v in overrides.items() if k not in ap_over}
-        from protocols import gate
-        args.envelope = gate.envelope_from_overrides(overrides.items())   # gate.FIELD=VALUE
-        for name, sim in (("geofence_radius_m", "SIM_ENV_R_M"), ("max_alt_m", "SIM_ENV_ALT_M"),
-                          ("max_horizontal_speed_m_s", "SIM_ENV_VEL"),
-                          ("max_accel_m_s2", "SIM_ENV_ACC")):
-            if f"gate.{name}" in overrides:   # the autopilot's PARAM_SET-able face of it
-                ap_over[sim] = float(getattr(args.envelope, name))
         wp, _ = apply_overrides(WorldParams(), cc.CoreParams(), world_over)
         n = round(args.tick / wp.physics_dt_s)
         if n < 1 or abs(n * wp.physics_dt_s - args.tick) > 1e-9:
@@ -129,9 +114,6 @@ def run(args: argparse.Namespace) -> int:
                              f"{wp.physics_dt_s} s")
         if args.speedup <= 0:
             raise ValueError("--speedup must be > 0")
-        from sitl import faults
-        plan = faults.plan_from_specs(args.fault, args.seed if args.fault_seed is None
-                                      else args.fault_seed)
         signing = None
         if args.signing_key is not None:
             from companion.mavlink_signing import LinkSigning
@@ -145,22 +127,11 @@ def run(args: argparse.Namespace) -> int:
                      seed=args.seed)
     host.ground_contact = True
     host.set_motors(False)
-    if plan.gusts or plan.tether:
-        try:
-            host.faults = faults.WorldFaults(plan, host.model)
-        except faults.FaultError as e:
-            print(f"skyleash-sitl serve: {e}", file=sys.stderr)
-            return 2
-    for line in plan.describe():
-        logging.getLogger("sitl.faults").info("fault: %s", line)
     ap = MavlinkAutopilot(args.autopilot, sysid=args.sysid, param_overrides=ap_over,
                           sim_values=sim_param_values(wp), unix_epoch_s=time.time(),
                           truth_rate_hz=args.truth_rate, tick_dt_s=args.tick,
                           gravity_m_s2=float(np.asarray(wp.quad.gravity_m_s2).reshape(-1)[0]),
-                          home_enu_m=(args.quad_start[0], args.quad_start[1], 0.0),
-                          envelope=args.envelope)
-    if plan.sensors:
-        ap.telemetry_faults = faults.TelemetryFaults(plan.sensors)
+                          home_enu_m=(args.quad_start[0], args.quad_start[1], 0.0))
     record = open(args.record, "wb") if args.record else None
     try:
         with contextlib.ExitStack() as stack:
@@ -179,12 +150,7 @@ def run(args: argparse.Namespace) -> int:
                     print(f"skyleash-sitl serve: {e}", file=sys.stderr)
                     return 2
                 tickers.append(node.tick)
-            rc = _serve(args, host, ap, endpoints, record, tickers)
-            if args.rover:
-                logging.getLogger("sitl.rover").info(
-                    "rover: cmd_vel accepted %d, rejected %s", node.accepted,
-                    node.rejected or "none")
-            return rc
+            return _serve(args, host, ap, endpoints, record, tickers)
     finally:
         if record is not None:
             record.close()
@@ -205,7 +171,7 @@ def _rover_node(args: argparse.Namespace, host: Any, wp: Any) -> Any:
         clock_origin_ns=0 if args.lockstep else time.time_ns(),
         position_sigma_m=float(np.max(wp.noise.rover_position_m)),
         heading_sigma_rad=float(np.max(wp.noise.rover_heading_rad)),
-        mission_start_s=args.mission_start, envelope=args.envelope,
+        mission_start_s=args.mission_start,
         **({"range_max_m": sc.roles.detection_range_m} if sc else {}))
     conf = zenoh_config.build_config(zenoh_config.options_from_args(args), [DEFAULT_LISTEN])
     return RoverNode(host, conf, params, rover_params=wp.rover, scenario=sc,
