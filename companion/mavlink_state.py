@@ -76,6 +76,14 @@ def _finite(*v: float) -> bool:
     return all(math.isfinite(x) for x in v)
 
 
+USED_MESSAGES: frozenset[str] = frozenset({
+    "HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "ATTITUDE_TARGET", "HIGHRES_IMU",
+    "EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT", "SYS_STATUS", "STATUSTEXT", "COMMAND_ACK"})
+"""What the companion reads: :meth:`TelemetryCache.receive`'s kinds and the ACKs
+:class:`protocols.mavlink.commands.CommandSender` waits for. The link decodes only these (the
+rest is CRC-checked, recorded, counted and dropped undecoded)."""
+
+
 class TelemetryCache:
     """Newest value of each message of interest (module docstring)."""
 

@@ -59,6 +59,10 @@ log = logging.getLogger("skyleash.companion")
 STOP_GRACE_S = 2.0
 """After STOPPED, keep ticking (rover zero, hold-mode ACK) at most this long [s]."""
 THRUST_MAX_AGE_S = 0.5
+LOCKSTEP_ODOM_WAIT_S = 0.010
+"""Lockstep: longest wall-clock wait for the rover's odometry of the tick [s] (it arrives in
+0.1–0.5 ms on loopback; the bound keeps a stalled rover link from stalling the loop)."""
+LOCKSTEP_POLL_S = 50e-6
 
 
 class RoleSource(Protocol):
@@ -104,6 +108,8 @@ class TickStats:
     ticks: int = 0
     core_ticks: int = 0
     late: int = 0
+    odom_waits_missed: int = 0
+    """Lockstep ticks whose rover odometry did not come within LOCKSTEP_ODOM_WAIT_S."""
 
     @staticmethod
     def _q(xs: list[float]) -> str:
@@ -117,7 +123,7 @@ class TickStats:
             return f"{self.ticks} ticks, no core ticks"
         return (f"{self.ticks} ticks, {self.core_ticks} core ticks; compute "
                 f"{self._q(self.compute_s)}; with output {self._q(self.output_s)}; "
-                f"{self.late} late")
+                f"{self.late} late; {self.odom_waits_missed} odometry waits missed")
 
 
 def _fmt(v: float) -> str:
@@ -369,6 +375,33 @@ class Runtime:
         # the hold-mode command (if any) has been answered or given up
         return self.mav.commands.pending() == 0 and now - self._stopped_at >= 0.1
 
+    def _await_odometry(self) -> None:
+        """Lockstep: the tick's ATTITUDE is here; wait (at most :data:`LOCKSTEP_ODOM_WAIT_S`
+        of wall time) for the rover's odometry of the same tick, which comes over Zenoh, the
+        slower path -- so the core sees the quad and the rover at one instant, as in-process.
+        Only while odometry has been arriving once per tick; after one miss the next ticks
+        go on without waiting until it does again."""
+        prev = self.rover.odom.stamp_ns if self.rover.odom is not None else None
+        if prev is None or not self._odom_each_tick:
+            self._odom_each_tick = prev is not None and prev != self._odom_used_ns
+            self._odom_used_ns = prev
+            return
+        deadline = time.monotonic() + LOCKSTEP_ODOM_WAIT_S
+        while True:
+            self.rover.poll(self.clock())
+            cur = self.rover.odom.stamp_ns if self.rover.odom is not None else None
+            if cur is not None and cur != self._odom_used_ns:
+                self._odom_used_ns = cur
+                return
+            if time.monotonic() >= deadline:
+                self._odom_each_tick = False
+                self.stats.odom_waits_missed += 1
+                return
+            time.sleep(LOCKSTEP_POLL_S)
+
+    _odom_each_tick = True
+    _odom_used_ns: int | None = None
+
     def run(self) -> int:
         """Until STOPPED (signal, duration, mission end) and the grace period; returns 0."""
         period = 1.0 / self.cfg.rate_hz
@@ -407,6 +440,9 @@ class Runtime:
                 if new:
                     assert att is not None
                     self._answered_ms = att.time_boot_ms
+                    if self.cfg.lockstep:
+                        self._await_odometry()
+                        now = self.clock()
                 self.tick(now, new_telemetry=new)
                 if self.done(now):
                     break

@@ -352,6 +352,14 @@ class MavlinkAutopilot:
             if now + 1e-9 >= due:
                 out.extend(self._builders[name](self._snap))
                 self._next_due[name] = due + period if due + period > now else now + period
+        # the lockstep contract: a tick's burst ends with its ATTITUDE, so a client that
+        # answers on a new ATTITUDE time_boot_ms has every other message of the tick already
+        # (UDP on loopback and TCP keep the order)
+        att = [m for m in out if m.get_type() == "ATTITUDE"]
+        if att:
+            out = [m for m in out if m.get_type() != "ATTITUDE"] + att
+        if self.telemetry_faults is not None:   # sensor faults on the wire (sitl/faults.py)
+            out = self.telemetry_faults.apply(now, out)
         return res, out
 
     # -- receiving ----------------------------------------------------------------------

@@ -292,15 +292,19 @@ class Server:
         self._stop = True
 
     def _send(self, msgs: Sequence[Any]) -> None:
-        for msg in msgs:
-            raw = self._codec.encode(msg)
-            if self.signing is not None:
-                raw = self.signing.sign(raw)
+        # encode the whole burst first, then send it back to back: a client woken by the
+        # first datagram finds the rest of the tick already there
+        raws = [self._codec.encode(msg) for msg in msgs]
+        if self.signing is not None:
+            raws = [self.signing.sign(raw) for raw in raws]
+        for raw in raws:
             for link in self.links:
                 link.send(raw)
-            if self._record is not None:
-                self._record.write(int(time.time() * 1e6), raw)
-            self.stats.tx += 1
+        if self._record is not None:
+            t_us = int(time.time() * 1e6)
+            for raw in raws:
+                self._record.write(t_us, raw)
+        self.stats.tx += len(raws)
 
     def _poll(self, timeout: float) -> None:
         assert self._sel is not None
@@ -333,9 +337,9 @@ class Server:
         self.host.set_motors(res.motors_on)
         self._tick_ms = self.ap.time_boot_ms
         self._answered = False
-        self._send(msgs)
-        for f in self._tickers:
+        for f in self._tickers:   # the rover's odometry first: Zenoh is the slower path
             f(self.t_s)
+        self._send(msgs)
 
     def _advance(self) -> None:
         self.host.advance(self.tick_dt_s)

@@ -68,6 +68,9 @@ class BadReason(enum.Enum):
     """A well-framed frame whose message id the dialect does not define."""
     TRUNCATED = "truncated"
     """A frame cut off by the end of the datagram or stream."""
+    NOT_DECODED = "not_decoded"
+    """Well framed and CRC-correct, but of a message the receiver said it does not use
+    (``decode_only``): not decoded, not an error (counted in ``CodecStats.not_decoded``)."""
 
 
 @dataclass(frozen=True)
@@ -140,7 +143,8 @@ class BadFrame:
     raw: bytes
     detail: str = ""
     header: FrameHeader | None = None
-    """The frame header for UNKNOWN_MSG_ID (pymavlink's MAVLink_unknown loses it)."""
+    """The frame header for UNKNOWN_MSG_ID and NOT_DECODED (pymavlink's MAVLink_unknown
+    loses it)."""
 
 
 Event = Frame | BadFrame
@@ -159,6 +163,8 @@ class CodecStats:
     bad: Counter[BadReason] = field(default_factory=Counter)
     """Corrupt regions by first cause (UNKNOWN_MSG_ID is not counted here)."""
     bad_bytes: int = 0
+    not_decoded: int = 0
+    """Good frames of messages outside ``decode_only`` (not errors, not decoded)."""
 
     @property
     def bad_frames(self) -> int:
@@ -177,6 +183,8 @@ class CodecStats:
             self.unknown_frames += 1
             if ev.header is not None:
                 self.unknown_ids[ev.header.msgid] += 1
+        elif ev.reason is BadReason.NOT_DECODED:
+            self.not_decoded += 1
         else:
             self.bad[ev.reason] += 1
             self.bad_bytes += len(ev.raw)
@@ -189,9 +197,13 @@ class FrameClassifier:
     environment, which pymavlink honours, has no effect) before pymavlink decodes.
     """
 
-    def __init__(self, dialect: Any = None) -> None:
+    def __init__(self, dialect: Any = None, decode_only: frozenset[int] | None = None) -> None:
         self.dialect: Any = mav if dialect is None else dialect
         self._mav: Any = self.dialect.MAVLink(None, 0, 0)
+        self.decode_only = decode_only
+        """Message ids to decode (None: all). Others are CRC-checked and reported as
+        ``BadFrame(NOT_DECODED)``: pymavlink's decode is ~30 µs a frame, and a companion
+        that uses 4 of the 20 messages an autopilot streams need not pay it for the rest."""
 
     def classify(self, raw: bytes, hdr: FrameHeader) -> Frame | BadFrame:
         if hdr.version == 2 and hdr.incompat_flags & ~IFLAG_SIGNED:
@@ -207,6 +219,8 @@ class FrameClassifier:
             return BadFrame(
                 BadReason.BAD_CRC, raw, f"msgid {hdr.msgid}: 0x{wire_crc:04x} != 0x{crc.crc:04x}"
             )
+        if self.decode_only is not None and hdr.msgid not in self.decode_only:
+            return BadFrame(BadReason.NOT_DECODED, raw, f"msgid {hdr.msgid}", hdr)
         try:
             msg = self._mav.decode(bytearray(raw))
         except (self.dialect.MAVError, struct.error, ValueError, TypeError, IndexError) as exc:
@@ -325,7 +339,7 @@ class FrameScanner:
                 if not confirmed:
                     self._skip(1, BadReason.JUNK, f"unconfirmed frame, msgid {hdr.msgid}", out)
                     continue
-            elif isinstance(ev, BadFrame):
+            elif isinstance(ev, BadFrame) and ev.reason is not BadReason.NOT_DECODED:
                 self._skip(1, ev.reason, ev.detail, out)
                 continue
             self._close_bad(out)
@@ -346,11 +360,12 @@ class Codec:
     ``codec.mav.<name>_encode(...)`` (which only constructs, it sends nothing).
     """
 
-    def __init__(self, src_system: int = 0, src_component: int = 0, *, dialect: Any = None) -> None:
+    def __init__(self, src_system: int = 0, src_component: int = 0, *, dialect: Any = None,
+                 decode_only: frozenset[int] | None = None) -> None:
         for name, value in (("src_system", src_system), ("src_component", src_component)):
             if not 0 <= value <= 255:
                 raise LocalProtocolError(f"{name} must be 0..255, got {value}")
-        self._classifier = FrameClassifier(dialect)
+        self._classifier = FrameClassifier(dialect, decode_only)
         self._mav: Any = self._classifier.dialect.MAVLink(None, src_system, src_component)
         self._scanner = FrameScanner(self._classifier)
         self.stats = CodecStats()
