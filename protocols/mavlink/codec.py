@@ -45,6 +45,8 @@ HEADER_LEN_V2 = 10
 CRC_LEN = 2
 SIGNATURE_LEN = 13
 IFLAG_SIGNED = 0x01
+MAX_FRAME_LEN = HEADER_LEN_V2 + 255 + CRC_LEN + SIGNATURE_LEN
+"""280: the longest frame a header can announce (signed MAVLink 2, 255-byte payload)."""
 
 #: A run of unusable bytes is reported as one BadFrame up to this many bytes; longer runs
 #: are cut into pieces of exactly this size (deterministic, so chunking cannot change it).
@@ -264,6 +266,13 @@ class FrameScanner:
         self._bad_prefix: bytes | None = None
         self._at_boundary = True
 
+    @property
+    def buffered(self) -> int:
+        """Bytes held between calls: an undecided tail (< prefix_len + MAX_FRAME_LEN + 1:
+        a frame waiting for its last byte, or an unknown-id frame waiting for the next
+        marker) plus an open bad region (< max_bad_run). Bounded whatever the input."""
+        return len(self._buf) + len(self._bad)
+
     def feed(self, data: bytes | bytearray) -> list[tuple[bytes | None, Event]]:
         """Add bytes; return what they complete. An undecided tail is kept."""
         self._buf += data
@@ -419,6 +428,12 @@ class Codec:
         was already returned by the previous call, so none is lost here.
         """
         return [ev for ev in self._counted(self._scanner.finish()) if isinstance(ev, BadFrame)]
+
+    @property
+    def buffered_bytes(self) -> int:
+        """Stream bytes held between calls; at most ``MAX_FRAME_LEN + MAX_BAD_RUN``
+        (4 376) whatever a peer sends (tests/test_parser_resilience.py)."""
+        return self._scanner.buffered
 
     def decode_frame(self, raw: bytes | bytearray) -> Frame | BadFrame:
         """Classify exactly one complete frame (not counted in stats). Never raises."""
