@@ -39,11 +39,11 @@ from typing import Any, BinaryIO
 from pymavlink.dialects.v20 import common as mav
 
 from companion.mavlink_signing import LinkSigning
-from companion.mavlink_state import TelemetryCache, enu_setpoint_to_ned
+from companion.mavlink_state import USED_MESSAGES, TelemetryCache, enu_setpoint_to_ned
 from companion.supervisor import Intent
 from protocols.errors import LocalProtocolError
 from protocols.mavlink import modes, setpoints, urls
-from protocols.mavlink.codec import Codec, Frame
+from protocols.mavlink.codec import BadReason, Codec, Frame
 from protocols.mavlink.commands import CommandOutcome, CommandResult, CommandSender
 from protocols.mavlink.tlog import TlogWriter
 from protocols.mavlink.urls import MavlinkUrl
@@ -145,7 +145,8 @@ class MavlinkLink:
         self.url = url
         self.signing = signing
         """MAVLink 2 signing (None: off): outgoing frames signed, incoming checked."""
-        self.codec = Codec(sysid, compid)
+        self.codec = Codec(sysid, compid, decode_only=frozenset(
+            getattr(mav, f"MAVLINK_MSG_ID_{name}") for name in USED_MESSAGES))
         self.cache = TelemetryCache(target_system=target_system, autopilot=autopilot)
         self.commands = CommandSender(own_system=sysid, own_component=compid,
                                       target_system=target_system, target_component=1)
@@ -159,10 +160,13 @@ class MavlinkLink:
         self._tcp_retry_s = 0.0
         self._last_heartbeat_s = -math.inf
         self._last_streams_s = -math.inf
+        self._streams_for: modes.AutopilotName | None = None
+        """The autopilot whose every interval request of the last round was ACCEPTED."""
+        self._streams_round: tuple[modes.AutopilotName, int] | None = None
+        self._streams_accepted = 0
         self._intents: dict[int, Intent] = {}
         self._outcomes: list[tuple[Intent, CommandOutcome]] = []
         self.tx = self.rx = self.tx_errors = 0
-        self._memory: list[bytes] | None = None
         self.boot_s = time.monotonic()
 
     # -- plumbing ---------------------------------------------------------------------------
@@ -207,25 +211,6 @@ class MavlinkLink:
             self._sock.close()
             self._sock = None
 
-    def open_memory(self) -> list[bytes]:
-        """Open without a socket (the in-memory transport): every frame sent is appended to
-        the returned list, for the caller to take; frames come in by :meth:`receive_bytes`.
-        ``sitl.traces`` drives the link so on a manual clock, so that the golden traces pin
-        what this process puts on the wire."""
-        self._memory = []
-        return self._memory
-
-    def receive_bytes(self, data: bytes, now: float) -> int:
-        """One datagram received outside :meth:`poll` (the in-memory transport): decoded
-        and taken in as :meth:`poll` does; returns the number of messages decoded."""
-        n = 0
-        for fr in self.codec.receive_frames(data) + list(self.codec.reset()):
-            if isinstance(fr, Frame):
-                n += 1
-                self._on_frame(fr, now)
-        self.rx += n
-        return n
-
     # -- receive ----------------------------------------------------------------------------
 
     def poll(self, now: float) -> int:
@@ -261,6 +246,8 @@ class MavlinkLink:
                 if isinstance(fr, Frame):
                     n += 1
                     self._on_frame(fr, now)
+                elif fr.reason is BadReason.NOT_DECODED and self._tlog is not None:
+                    self._tlog.write(int(time.time() * 1e6), fr.raw)   # recorded, unused
         self.rx += n
         return n
 
@@ -281,6 +268,10 @@ class MavlinkLink:
             self._outcomes.append((intent, o))
         elif o.command == CMD_SET_MESSAGE_INTERVAL and not o.result.ok:
             log.debug("SET_MESSAGE_INTERVAL refused: %s", o.result.name)
+        elif o.command == CMD_SET_MESSAGE_INTERVAL and self._streams_round is not None:
+            self._streams_accepted += 1
+            if self._streams_accepted == self._streams_round[1]:
+                self._streams_for = self._streams_round[0]
 
     def outcomes(self) -> list[tuple[Intent, CommandOutcome]]:
         """Finished intent commands since the last call."""
@@ -295,10 +286,6 @@ class MavlinkLink:
             raw = self.signing.sign(raw)
         if self._tlog is not None:
             self._tlog.write(int(time.time() * 1e6), raw)
-        if self._memory is not None:
-            self._memory.append(raw)
-            self.tx += 1
-            return
         s = self._sock
         if s is None:
             return
@@ -317,10 +304,6 @@ class MavlinkLink:
             if self.url.kind == "tcp":
                 self._tcp_drop(str(e))
 
-    def send_message(self, msg: Any) -> None:
-        """Send one message as it is (what no intent covers: PARAM_SET, SET_MODE)."""
-        self._send(msg)
-
     @property
     def autopilot(self) -> modes.AutopilotName | None:
         return self.cache.autopilot
@@ -334,8 +317,12 @@ class MavlinkLink:
                 mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0,
                 mav.MAV_STATE_ACTIVE, 3))
         ap = self.autopilot
+        # ask for our rates as soon as the autopilot is known -- its defaults are not ours
+        # (PX4 streams LOCAL_POSITION_NED at 30 Hz and ATTITUDE_TARGET at 10 Hz on an onboard
+        # link): again every period until each request was ACCEPTED, and whenever the
+        # telemetry stops (a lost request, or an autopilot that rebooted)
         if (ap is not None and self.cache.heartbeat is not None
-                and self.cache.telemetry_age(now) > 0.5
+                and (self._streams_for != ap or self.cache.telemetry_age(now) > 0.5)
                 and now - self._last_streams_s >= STREAM_REQUEST_PERIOD_S):
             self._last_streams_s = now
             msgs, cmds = stream_requests(ap, self.rate_hz, target_system=self.target_system)
@@ -344,6 +331,7 @@ class MavlinkLink:
             # every interval request, each its own command (the sender queues same-id
             # commands one after the other); none if a previous round is still outstanding
             if all(self.commands.pending(cid) == 0 for cid, _ in cmds):
+                self._streams_round, self._streams_accepted = (ap, len(cmds)), 0
                 for cid, params in cmds:
                     self.commands.submit(cid, params, now)
             log.info("MAVLink %s: %s detected; requesting telemetry at %g Hz", self.url, ap,
