@@ -140,12 +140,18 @@ class TelemetryCache:
             if not _finite(*v):
                 self._reject(kind)
                 return
+            if self._overtaken(self.attitude, msg, now):
+                self._reject(f"{kind}:reordered")
+                return
             self.attitude = Attitude(int(msg.time_boot_ms), (v[0], v[1], v[2]),
                                      (v[3], v[4], v[5]), now)
         elif kind == "LOCAL_POSITION_NED":
             v = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
             if not _finite(*v):
                 self._reject(kind)
+                return
+            if self._overtaken(self.local_position, msg, now):
+                self._reject(f"{kind}:reordered")
                 return
             self.local_position = LocalPosition(int(msg.time_boot_ms), (v[0], v[1], v[2]),
                                                 (v[3], v[4], v[5]), now)
@@ -169,6 +175,17 @@ class TelemetryCache:
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(
                 "utf-8", "replace")
             self.statustexts.append((now, int(msg.severity), text.rstrip("\x00")))
+
+    REORDER_WINDOW_S = 0.5
+    """A message stamped before the cached one is dropped while that one is younger than
+    this [s] (the quad-telemetry watchdog's limit); after it, any stamp is taken (a reboot)."""
+
+    def _overtaken(self, cached: Attitude | LocalPosition | None, msg: Any, now: float) -> bool:
+        """``msg`` was overtaken by the cached, newer sample: a jittery link reorders
+        datagrams, and keeping the newer one keeps the vehicle clock (the newest ATTITUDE's
+        ``time_boot_ms``: the core's, the mission's) monotonic."""
+        return (cached is not None and int(msg.time_boot_ms) < cached.time_boot_ms
+                and now - cached.t_s <= self.REORDER_WINDOW_S)
 
     # -- ages and readiness ----------------------------------------------------------------
 

@@ -32,7 +32,7 @@ Theory of operation (the table below is the whole state machine; a pair not in i
   then the process exits. Terminal.
 
 Watchdogs (``SupervisorConfig``): quad telemetry (ATTITUDE and LOCAL_POSITION_NED) older than
-0.5 s, or the autopilot's 1 Hz HEARTBEAT older than 1.5 s; rover odometry older than 1 s or its
+0.5 s, or the autopilot's 1 Hz HEARTBEAT older than 5 s; rover odometry older than 1 s or its
 liveliness token gone. Neither autopilot stops a position-setpoint stream reliably (PX4 falls
 back to Return after 1 s; ArduPilot holds a position target for ever), hence these.
 """
@@ -155,8 +155,11 @@ class SupervisorConfig:
     takeoff_timeout_s: float = 40.0
     quad_telemetry_timeout_s: float = 0.5
     """ATTITUDE / LOCAL_POSITION_NED older than this: quad link lost [s]."""
-    heartbeat_timeout_s: float = 1.5
-    """The autopilot's HEARTBEAT (1 Hz) older than this: quad link lost [s]."""
+    heartbeat_timeout_s: float = 5.0
+    """The autopilot's HEARTBEAT (1 Hz) older than this: quad link lost [s]. 5 s as
+    ArduPilot's FS_GCS_TIMEOUT: at 1.5 s one lost heartbeat was a hold (under 20 % loss, a
+    hold every few seconds); 5 s needs 5 in a row (0.2⁵ = 3·10⁻⁴ per heartbeat). A dead
+    autopilot is still caught in 0.5 s by the 50 Hz telemetry's age."""
     rover_timeout_s: float = 1.0
     """Rover odometry older than this (or its liveliness token gone): rover link lost [s]."""
     stream_before_mode_s: float = 1.2

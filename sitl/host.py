@@ -22,6 +22,7 @@ from companion.core.model import F64
 from companion.core.params import WorldParams
 from companion.core.telemetry import QuadTelemetry, RoverOdometry
 from sitl import sense, world
+from sitl.faults import WorldFaults
 from sitl.loop import N_NOISE_QUAD, N_NOISE_ROVER, NoiseStream
 
 
@@ -83,11 +84,14 @@ class WorldHost:
         wind = np.zeros((1, 3))
         u = world.Inputs(setpoint=self.setpoint[None].copy(),
                          rover_cmd=self.rover_cmd[None].copy(), wind_m_s=wind)
-        if (self._wind is None and self.motors_on
+        # sitl/faults.py: a tether fault's world model and a gust's wind, held over the tick
+        wm = self.model if self.faults is None else self.faults.model_at(self.t_s, self.model)
+        gust = None if self.faults is None else self.faults.wind_at(self.t_s)
+        if (self._wind is None and gust is None and self.motors_on
                 and not (self.ground_contact and self.x[0, m.Z] < GROUND_CHECK_ABOVE_M)):
             # nothing to do between the physics steps: one call of the compiled kernel
             # (the same numbers as n single steps, bit for bit)
-            self.x = world.advance(self.model, self.x, u, n, dt_p)
+            self.x = world.advance(wm, self.x, u, n, dt_p)
             self.t_s += n * dt_p
             return
         for _ in range(n):
@@ -95,13 +99,21 @@ class WorldHost:
                 self._gust = world.wind_gust_update(self._gust, dt_p, self.model,
                                                     self._wind.next())
                 u = dataclasses.replace(u, wind_m_s=world.wind_vector(self._gust, self.model))
-            self.x = world.advance(self.model, self.x, u, 1, dt_p)
+            if gust is not None:
+                u = dataclasses.replace(u, wind_m_s=(wind if self._wind is None else
+                                                     world.wind_vector(self._gust, self.model))
+                                        + gust)
+            self.x = world.advance(wm, self.x, u, 1, dt_p)
             if not self.motors_on:
                 self._rotors_stopped(dt_p)
             elif self.ground_contact and self.x[0, m.Z] < 0.0:
                 self.x[0, m.Z] = 0.0
                 self.x[0, m.Z_D] = max(0.0, float(self.x[0, m.Z_D]))
         self.t_s += n * dt_p
+
+    faults: WorldFaults | None = None
+    """Gusts and tether faults (:class:`sitl.faults.WorldFaults`; set by serve's
+    ``--fault``); None leaves the world exactly as without."""
 
     ground_contact = False
     """Clamp the flying quad at z >= 0 (set per instance by the MAVLink serve loop; off by
@@ -157,7 +169,8 @@ class WorldHost:
     _telemetry: tuple[QuadTelemetry, RoverOdometry] | None = None
 
     def truth(self) -> Truth:
-        f = world.tether_force_on_quad_n(self.x, self.model)[0]
+        f = world.tether_force_on_quad_n(self.x, self.model if self.faults is None
+                                         else self.faults.model_at(self.t_s, self.model))[0]
         qp = self.x[0, world.QUAD_POS]
         rp = world.rover_attach_m(self.x)[0]
         return Truth(tether_force_on_quad_n=f, tether_length_m=float(np.linalg.norm(qp - rp)),

@@ -256,6 +256,10 @@ def _finite(*vals: float) -> bool:
 class MavlinkAutopilot:
     """One emulated autopilot (see the module docstring)."""
 
+    telemetry_faults: Any = None
+    """A :class:`sitl.faults.TelemetryFaults` (serve's ``--fault sensor@…``): applied to each
+    tick's messages; None sends them as they are."""
+
     def __init__(self, personality: Personality, *, sysid: int = 1, compid: int = 1,
                  home: Home | None = None, param_overrides: Mapping[str, float] | None = None,
                  sim_values: Mapping[str, float] | None = None, unix_epoch_s: float = 0.0,
@@ -358,6 +362,8 @@ class MavlinkAutopilot:
         att = [m for m in out if m.get_type() == "ATTITUDE"]
         if att:
             out = [m for m in out if m.get_type() != "ATTITUDE"] + att
+        if self.telemetry_faults is not None:   # sensor faults on the wire (sitl/faults.py)
+            out = self.telemetry_faults.apply(now, out)
         if self.telemetry_faults is not None:   # sensor faults on the wire (sitl/faults.py)
             out = self.telemetry_faults.apply(now, out)
         return res, out

@@ -93,6 +93,11 @@ class RunPlan:
     out: Path
     world_overrides: Mapping[str, Any]
     core_overrides: Mapping[str, Any]
+    realtime: bool = False
+    """serve ``--realtime`` and the companion at its fixed rate (no lockstep): wall-clock
+    delay and loss on the links then act as on a vehicle."""
+    serve_extra: tuple[str, ...] = ()
+    """More serve flags (e.g. ``--fault …``)."""
 
 
 def _write_params(path: Path, overrides: Mapping[str, Any]) -> None:
@@ -104,19 +109,26 @@ def _write_params(path: Path, overrides: Mapping[str, Any]) -> None:
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
-def _commands(plan: RunPlan, sc: scenario.Scenario) -> tuple[list[str], list[str]]:
+def _commands(plan: RunPlan, sc: scenario.Scenario,
+              proxy_port: int | None = None) -> tuple[list[str], list[str], int]:
+    """serve's and the companion's command lines and the companion's MAVLink UDP port (PX4;
+    0 for TCP). With ``proxy_port`` serve sends there instead (a chaos proxy forwards)."""
     zport, cport = _free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_STREAM)
     if plan.autopilot == "px4":
         mport = _free_port(socket.SOCK_DGRAM)
-        serve_ep, comp_ep = f"udpout:127.0.0.1:{mport}", f"udpin:127.0.0.1:{mport}"
+        serve_ep = f"udpout:127.0.0.1:{mport if proxy_port is None else proxy_port}"
+        comp_ep = f"udpin:127.0.0.1:{mport}"
     else:
+        if proxy_port is not None:
+            raise ValueError("the chaos proxy is UDP: use the px4 personality")
         mport = _free_port(socket.SOCK_STREAM)
         serve_ep, comp_ep = f"tcpin:127.0.0.1:{mport}", f"tcp:127.0.0.1:{mport}"
     r0, rv0 = (tuple(float(v) for v in a) for a in sc.rover_path.at(0.0))
     heading = float(np.arctan2(rv0[1], rv0[0])) if np.hypot(*rv0) > 0 else 0.0
     q0 = tuple(float(v) for v in sc.quad_path.at(0.0)[0])
     end_s = plan.mission_start_s + sc.duration_s + 5.0
-    serve = ["-m", "sitl", "serve", "--lockstep", "--autopilot", plan.autopilot,
+    serve = ["-m", "sitl", "serve", "--realtime" if plan.realtime else "--lockstep",
+             "--rover-clock", "sim", "--autopilot", plan.autopilot,
              "--mavlink", serve_ep, "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
              "--scenario", plan.scenario_path, "--rover-role", "arbiter",
              "--mission-start", repr(plan.mission_start_s),
@@ -127,15 +139,17 @@ def _commands(plan: RunPlan, sc: scenario.Scenario) -> tuple[list[str], list[str
              "--seed", str(plan.seed), "--duration", repr(end_s), "--truth-rate", "50"]
     for k, v in plan.world_overrides.items():
         serve += ["--param", f"{k}={v}"]
+    serve += list(plan.serve_extra)
     params = plan.out / "core_params.toml"
     _write_params(params, {**plan.core_overrides, "variant": plan.variant})
     companion = ["-m", "companion", "--mavlink", comp_ep, "--zenoh", f"tcp/127.0.0.1:{zport}",
                  "--zenoh-listen", f"tcp/127.0.0.1:{cport}", "--scenario", plan.scenario_path,
                  "--params", str(params), "--takeoff", repr(sc.quad_altitude_m),
-                 "--origin", f"{q0[0]!r},{q0[1]!r}", "--lockstep",
+                 "--origin", f"{q0[0]!r},{q0[1]!r}",
+                 *(() if plan.realtime else ("--lockstep",)),
                  "--mission-start", repr(plan.mission_start_s),
                  "--record", str(plan.out / "companion.tlog")]
-    return serve, companion
+    return serve, companion, mport if plan.autopilot == "px4" else 0
 
 
 _STATUS = re.compile(r"event=status state=(\w+) .*?leader=(\w+) mission_t=([\d.]+)")
@@ -253,9 +267,17 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
                    seed: int | None = None, overrides: Mapping[str, Any] | None = None,
                    variant: str | None = None, mission_start_s: float = DEFAULT_MISSION_START_S,
                    timeout_s: float = 900.0, figures: bool = True,
-                   progress: TextIO | None = sys.stderr) -> dict[str, Any]:
+                   progress: TextIO | None = sys.stderr, realtime: bool = False,
+                   chaos: tuple[Any, Any, int] | None = None,
+                   serve_extra: Sequence[str] = ()) -> dict[str, Any]:
     """Run the scenario over sockets; write the outputs (module docstring); return the
-    metrics document."""
+    metrics document.
+
+    ``realtime``: serve ``--realtime``, the companion at its fixed rate (see :class:`RunPlan`).
+    ``chaos`` = (fwd, back, seed): a :class:`sitl.chaos.ChaosProxy` in this process between
+    serve's MAVLink and the companion's (PX4 only), ``fwd`` the telemetry direction, ``back``
+    the companion's; its counts go into the document as ``chaos``. ``serve_extra``: more
+    serve flags (``--fault …``)."""
     if autopilot not in ("px4", "ardupilot"):
         raise ValueError(f"autopilot must be px4 or ardupilot, got {autopilot!r}")
     sc = scenario.load(name_or_path)
@@ -275,8 +297,27 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
     w_over, c_over = _split_overrides(overrides)
     plan = RunPlan(scenario_path=scen_path, autopilot=autopilot, seed=sc.seed, variant=variant,
                    mission_start_s=mission_start_s, out=out, world_overrides=w_over,
-                   core_overrides={k: v for k, v in c_over.items() if k not in sc.params})
-    serve_cmd, comp_cmd = _commands(plan, sc)
+                   core_overrides={k: v for k, v in c_over.items() if k not in sc.params},
+                   realtime=realtime, serve_extra=tuple(serve_extra))
+    proxy = None
+    with contextlib.ExitStack() as stack:
+        if chaos is not None:
+            from sitl.chaos import ChaosProxy
+            proxy_port = _free_port(socket.SOCK_DGRAM)
+            serve_cmd, comp_cmd, comp_port = _commands(plan, sc, proxy_port)
+            proxy = ChaosProxy(("127.0.0.1", proxy_port), ("127.0.0.1", comp_port),
+                               fwd=chaos[0], back=chaos[1], seed=chaos[2]).start()
+            stack.callback(proxy.stop)
+        else:
+            serve_cmd, comp_cmd, _ = _commands(plan, sc)
+        wall0 = _run_processes(serve_cmd, comp_cmd, out, timeout_s, mission_start_s,
+                               progress)
+    return _finish(out, sc, overrides, variant, autopilot, mission_start_s, wall0, figures,
+                   None if proxy is None else proxy.summary())
+
+
+def _run_processes(serve_cmd: list[str], comp_cmd: list[str], out: Path, timeout_s: float,
+                   mission_start_s: float, progress: TextIO | None) -> float:
     wall0 = last_line = time.monotonic()
     clog, slog = out / "companion.log", out / "serve.log"
     with _process(serve_cmd, slog) as sp:
@@ -296,6 +337,13 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
                 print(file=progress)
             if cp.returncode != 0:
                 raise RunError(f"the companion exited with {cp.returncode}; see {clog}")
+    return wall0
+
+
+def _finish(out: Path, sc: scenario.Scenario, overrides: Mapping[str, Any], variant: str,
+            autopilot: str, mission_start_s: float, wall0: float, figures: bool,
+            chaos_summary: dict[str, Any] | None) -> dict[str, Any]:
+    clog = out / "companion.log"
     log = clog.read_text(errors="replace")
     if "mission complete" not in log:
         raise RunError(f"the companion stopped before the mission's end; see {clog}")
@@ -309,6 +357,8 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
     doc["autopilot"] = autopilot
     doc["mission_start_s"] = mission_start_s
     doc["wall_time_s"] = time.monotonic() - wall0
+    if chaos_summary is not None:
+        doc["chaos"] = chaos_summary
     compute = re.search(r"compute median (\d+) us, p99 (\d+) us", log)
     if compute:
         doc["companion_compute_us"] = {"median": int(compute.group(1)),

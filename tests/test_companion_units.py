@@ -131,7 +131,7 @@ def test_no_takeoff_without_altitude_waits_on_ground_and_joins_in_air():
 
 @pytest.mark.parametrize("loss,kw", [
     ("telemetry", dict(telemetry_age_s=0.51)),
-    ("heartbeat", dict(heartbeat_age_s=1.51)),
+    ("heartbeat", dict(heartbeat_age_s=sv.SupervisorConfig().heartbeat_timeout_s + 0.01)),
     ("odom", dict(rover_odom_age_s=1.01)),
     ("liveliness", dict(rover_alive=False)),
 ])

@@ -50,6 +50,14 @@ def add_parser(sub: Any) -> None:
                    "quad.aero_drag_n_s2_m2=0.05, noise.position_m=0.02) or autopilot "
                    "parameter (e.g. COM_OF_LOSS_T=0.5); repeatable")
     p.add_argument("--seed", type=int, default=0, help="seed of sensor noise and gusts")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault (sitl/faults.py; docs/sitl-mavlink.md): "
+                   "sensor@T+D:ch=attitude|position|velocity|thrust,mode=off|stuck|nan|bias|"
+                   "delay[,bias=X/Y/Z][,delay=S], gust@T+D:speed=V,dir=DEG, "
+                   "gusts@T+D:n=N[,speed=3-8,dur=1-3], slack@T+D[:dl=M], snag@T+D[:dl=M,k=F]; "
+                   "T on the simulated clock [s]; repeatable")
+    p.add_argument("--fault-seed", type=int, default=None, metavar="N",
+                   help="seed of random fault schedules (gusts@…); default --seed")
     p.add_argument("--truth-rate", type=float, default=10.0, metavar="HZ",
                    help="SITL-only ground truth (DEBUG_VECT / NAMED_VALUE_FLOAT); 0 = off")
     p.add_argument("--quad-start", type=lambda s: _xy(s, 2), default=[0.0, 0.0],
@@ -80,6 +88,9 @@ def add_parser(sub: Any) -> None:
     rv.add_argument("--mission-start", type=float, default=0.0, metavar="S",
                     help="simulated time at which the scenario's clock (role schedule, rover "
                     "leader path) starts; give the companion the same")
+    rv.add_argument("--rover-clock", choices=("auto", "sim", "wall"), default="auto",
+                    help="the rover's ROS stamps: simulated seconds, or the wall clock's "
+                    "epoch plus them; auto: sim in lockstep, wall in real time")
     rv.add_argument("--rover-record", metavar="DIR", default=None,
                     help="write the rover's topics as a rosbag2 (MCAP) into DIR")
     from companion import zenoh_config
@@ -114,6 +125,9 @@ def run(args: argparse.Namespace) -> int:
                              f"{wp.physics_dt_s} s")
         if args.speedup <= 0:
             raise ValueError("--speedup must be > 0")
+        from sitl import faults
+        plan = faults.plan_from_specs(args.fault, args.seed if args.fault_seed is None
+                                      else args.fault_seed)
         signing = None
         if args.signing_key is not None:
             from companion.mavlink_signing import LinkSigning
@@ -127,11 +141,21 @@ def run(args: argparse.Namespace) -> int:
                      seed=args.seed)
     host.ground_contact = True
     host.set_motors(False)
+    if plan.gusts or plan.tether:
+        try:
+            host.faults = faults.WorldFaults(plan, host.model)
+        except faults.FaultError as e:
+            print(f"skyleash-sitl serve: {e}", file=sys.stderr)
+            return 2
+    for line in plan.describe():
+        logging.getLogger("sitl.faults").info("fault: %s", line)
     ap = MavlinkAutopilot(args.autopilot, sysid=args.sysid, param_overrides=ap_over,
                           sim_values=sim_param_values(wp), unix_epoch_s=time.time(),
                           truth_rate_hz=args.truth_rate, tick_dt_s=args.tick,
                           gravity_m_s2=float(np.asarray(wp.quad.gravity_m_s2).reshape(-1)[0]),
                           home_enu_m=(args.quad_start[0], args.quad_start[1], 0.0))
+    if plan.sensors:
+        ap.telemetry_faults = faults.TelemetryFaults(plan.sensors)
     record = open(args.record, "wb") if args.record else None
     try:
         with contextlib.ExitStack() as stack:
@@ -168,7 +192,8 @@ def _rover_node(args: argparse.Namespace, host: Any, wp: Any) -> Any:
     sc = scenario.load(args.scenario) if args.scenario else None
     params = RoverNodeParams(
         style=KeyStyle(args.key_style), topics=RoverTopics(namespace=args.namespace),
-        clock_origin_ns=0 if args.lockstep else time.time_ns(),
+        clock_origin_ns=0 if (args.lockstep if args.rover_clock == "auto"
+                              else args.rover_clock == "sim") else time.time_ns(),
         position_sigma_m=float(np.max(wp.noise.rover_position_m)),
         heading_sigma_rad=float(np.max(wp.noise.rover_heading_rad)),
         mission_start_s=args.mission_start,
