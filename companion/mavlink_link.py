@@ -167,6 +167,7 @@ class MavlinkLink:
         self._intents: dict[int, Intent] = {}
         self._outcomes: list[tuple[Intent, CommandOutcome]] = []
         self.tx = self.rx = self.tx_errors = 0
+        self._memory: list[bytes] | None = None
         self.boot_s = time.monotonic()
 
     # -- plumbing ---------------------------------------------------------------------------
@@ -210,6 +211,25 @@ class MavlinkLink:
         if self._sock is not None:
             self._sock.close()
             self._sock = None
+
+    def open_memory(self) -> list[bytes]:
+        """Open without a socket (the in-memory transport): every frame sent is appended to
+        the returned list, for the caller to take; frames come in by :meth:`receive_bytes`.
+        ``sitl.traces`` drives the link so on a manual clock, so that the golden traces pin
+        what this process puts on the wire."""
+        self._memory = []
+        return self._memory
+
+    def receive_bytes(self, data: bytes, now: float) -> int:
+        """One datagram received outside :meth:`poll` (the in-memory transport): decoded
+        and taken in as :meth:`poll` does; returns the number of messages decoded."""
+        n = 0
+        for fr in self.codec.receive_frames(data) + list(self.codec.reset()):
+            if isinstance(fr, Frame):
+                n += 1
+                self._on_frame(fr, now)
+        self.rx += n
+        return n
 
     # -- receive ----------------------------------------------------------------------------
 
@@ -286,6 +306,10 @@ class MavlinkLink:
             raw = self.signing.sign(raw)
         if self._tlog is not None:
             self._tlog.write(int(time.time() * 1e6), raw)
+        if self._memory is not None:
+            self._memory.append(raw)
+            self.tx += 1
+            return
         s = self._sock
         if s is None:
             return
@@ -303,6 +327,10 @@ class MavlinkLink:
             self.tx_errors += 1
             if self.url.kind == "tcp":
                 self._tcp_drop(str(e))
+
+    def send_message(self, msg: Any) -> None:
+        """Send one message as it is (what no intent covers: PARAM_SET, SET_MODE)."""
+        self._send(msg)
 
     @property
     def autopilot(self) -> modes.AutopilotName | None:

@@ -11,9 +11,11 @@ the SITL's sans-I/O pieces on a **manual clock**:
   received during the tick with ``now`` = the tick's time, then the physics advance), with
   frames stamped by simulated time (``epoch + t``) instead of the wall clock;
 - :class:`RoverHarness`: the same world and :class:`sitl.rover_node.RoverCore`;
-- :class:`CompanionReplica`: the companion side rebuilt from the pure control core
-  (:class:`companion.core.core.CompanionCore`) and the companion's telemetry decoder
-  (:class:`companion.mavlink_state.TelemetryCache`), sending SET_POSITION_TARGET_LOCAL_NED.
+- :class:`CompanionReplica`: the companion side: the pure control core
+  (:class:`companion.core.core.CompanionCore`) and the companion process's own MAVLink
+  adapter (:class:`companion.mavlink_link.MavlinkLink` on its in-memory transport: its codec,
+  telemetry cache, CommandSender, heartbeat, stream requests and ``send_setpoint``), so what
+  the process puts on the wire is what the golden traces pin.
 
 A trace is a ``.tlog`` file or a rosbag2 directory, with an optional sidecar
 ``<name>.meta.json`` (:class:`TraceMeta`: personality, seed, tick, epoch, sources, who
@@ -44,11 +46,12 @@ from companion.core import core as cc
 from companion.core import roles
 from companion.core.params import WorldParams
 from companion.core.telemetry import RoverOdometry
-from companion.mavlink_state import TelemetryCache, enu_setpoint_to_ned, quad_telemetry
+from companion.mavlink_state import quad_telemetry
+from companion.supervisor import Intent
 from protocols import arbiter as arb
 from protocols import ros2
 from protocols import traces as pt
-from protocols.mavlink import modes, setpoints
+from protocols.mavlink import modes
 from protocols.mavlink.codec import CodecStats, Frame, FrameClassifier
 from protocols.mavlink.tlog import TlogReader, TlogWriter
 from sitl.host import WorldHost
@@ -99,12 +102,18 @@ class TraceMeta:
     and the Arbiter, each way."""
     loss_seed: int = 0
     """Seed of the loss draws (``numpy.random.default_rng``)."""
+    script: str = ""
+    """The :data:`GOLDEN` script the companion side ran (its supervisor's decisions): a
+    replay against the companion runs it again and compares every frame of the companion;
+    empty (not a golden trace): only the setpoints are compared."""
 
     def to_json(self) -> str:
         d = dataclasses.asdict(self)
         if not self.arbiter_file:   # the role-swap keys only where they mean something
             for k in ("arbiter_file", "role_switch_s", "loss", "loss_seed"):
                 del d[k]
+        if not self.script:
+            del d["script"]
         return json.dumps(d, indent=2, sort_keys=True) + "\n"
 
     @classmethod
@@ -291,68 +300,94 @@ class RoverHarness:
         self.t_s = self.host.t_s
 
 
-def encode_setpoint(sp_enu: Any, time_boot_ms: int, autopilot: modes.AutopilotName,
-                    target: tuple[int, int]) -> Any:
-    """The companion's SET_POSITION_TARGET_LOCAL_NED for a core setpoint row (ENU): position
-    and yaw (the velocity feedforward is off by default, CoreParams.quad_velocity_feedforward).
-
-    HOOK(companion-process): ``companion/mavlink_link.py`` (MavlinkLink.send_setpoint) is being
-    written; once it has landed, build the message with its encoder here so that the golden
-    traces pin the process's own wire output, not this stand-in. Until then this is the same
-    path it is expected to take: :func:`companion.mavlink_state.enu_setpoint_to_ned` and
-    :func:`protocols.mavlink.setpoints.position_target_local_ned`.
-    """
-    pos, _vel, yaw = enu_setpoint_to_ned(sp_enu)
-    return setpoints.position_target_local_ned(time_boot_ms, pos, None, yaw,
-                                               target_system=target[0],
-                                               target_component=target[1],
-                                               autopilot=autopilot)
-
-
 class CompanionReplica:
-    """The companion's MAVLink side for the quad, on a manual clock: telemetry in through the
-    companion's decoder, one core step per tick, a setpoint out while the window is open.
+    """The companion process's MAVLink side for the quad, on a manual clock: its own adapter
+    (:class:`companion.mavlink_link.MavlinkLink` on the in-memory transport,
+    :meth:`~companion.mavlink_link.MavlinkLink.open_memory`) — telemetry in through the
+    link's codec and :class:`~companion.mavlink_state.TelemetryCache`, one core step per tick,
+    the setpoint out by :meth:`~companion.mavlink_link.MavlinkLink.send_setpoint`, and, with a
+    ``script`` (the supervisor's decisions of a golden trace), its HEARTBEAT and stream
+    requests (:meth:`~companion.mavlink_link.MavlinkLink.service`), intents
+    (:meth:`~companion.mavlink_link.MavlinkLink.request`) and commands through its
+    :class:`~protocols.mavlink.commands.CommandSender`. So the golden traces pin the bytes
+    this process puts on the wire, one encoder, no stand-in.
 
     The rover is parked at ``meta.rover_start`` (the quad-only traces carry no rover
     odometry); the rover leads, so the quad follows through the ESO and admittance.
     """
 
-    PRODUCES = frozenset({"SET_POSITION_TARGET_LOCAL_NED"})
+    SETPOINTS = frozenset({"SET_POSITION_TARGET_LOCAL_NED"})
+    """What it produces without a script (the rest of a recording is re-sent, not compared)."""
 
-    def __init__(self, meta: TraceMeta) -> None:
-        from protocols.mavlink.codec import Codec
+    def __init__(self, meta: TraceMeta,
+                 script: Sequence[tuple[float, Any]] | None = None) -> None:
+        from companion.mavlink_link import MavlinkLink, parse_url
         self.meta = meta
-        self.cache = TelemetryCache(target_system=meta.autopilot_source[0],
-                                    autopilot=meta.personality)
+        sysid, compid = meta.companion_source
+        # the endpoint is never opened: open_memory() is the transport
+        self.link = MavlinkLink(parse_url("udpout:127.0.0.1:14540"), sysid=sysid,
+                                compid=compid, target_system=meta.autopilot_source[0],
+                                rate_hz=1.0 / meta.tick_s)
+        self._sent = self.link.open_memory()
+        self.cache = self.link.cache
         self.core = cc.CompanionCore(cc.CoreParams(control_dt_s=meta.tick_s))
-        self.codec = Codec(*meta.companion_source)
+        self.scripted = script is not None
+        self._pending = sorted(script or (), key=lambda a: a[0])
         x, y, yaw = meta.rover_start
         self._rover = RoverOdometry(pos_m=np.array([[x, y]]), yaw_rad=np.array([yaw]),
                                     speed_m_s=np.zeros(1))
         self.steps = 0
 
     def receive(self, frame: Frame, now_s: float) -> None:
-        self.cache.receive(frame.msg, frame.header.sysid, frame.header.compid, now_s)
+        self.link.receive_bytes(frame.raw, now_s)
+
+    def resend(self, frame: Frame) -> None:
+        """Without a script: a recorded frame of ours that we do not produce, encoded (not
+        sent) so that the link's sequence numbers stay in step with the recording."""
+        self.link.codec.encode(frame.msg)
+
+    def _act(self, action: Any, now_s: float) -> None:
+        what = action[0]
+        link = self.link
+        if what == "intent":
+            link.request(action[1], now_s, takeoff_alt_m=action[2])
+        elif what == "command":   # sent by the service() that follows
+            link.commands.submit(action[1], action[2], now_s)
+        elif what == "param":
+            _, name, value, ptype = action
+            t = self.meta.autopilot_source
+            link.send_message(link.codec.mav.param_set_encode(t[0], t[1], name, value, ptype))
+        elif what == "set_mode":
+            link.send_message(link.codec.mav.set_mode_encode(
+                self.meta.autopilot_source[0], modes.BaseMode.CUSTOM_MODE_ENABLED, action[1]))
+        else:
+            raise ValueError(f"unknown script action {action!r}")
 
     def tick(self, now_s: float, role: int | None = roles.ROVER_LEADS) -> list[bytes]:
-        """One core step and its setpoint; ``role``: who leads (the arbiter's verdict for the
-        quad in the role-swap traces), None: not granted, no setpoint (the runtime's gap)."""
+        """One tick of the companion's MAVLink side; the frames it sent, in order. With a
+        script: the actions due, then the link's service (heartbeat, stream requests,
+        commands). Then one core step and its setpoint while the window is open; ``role``: who
+        leads (the arbiter's verdict for the quad in the role-swap traces), None: not
+        granted, no setpoint (the runtime's gap)."""
+        if self.scripted:
+            while self._pending and self._pending[0][0] <= now_s + 1e-9:
+                self._act(self._pending.pop(0)[1], now_s)
+            self.link.service(now_s)
         t0, t1 = self.meta.setpoint_window_s
         c = self.cache
-        if role is None or not (t0 - 1e-9 <= now_s < t1 - 1e-9) or c.attitude is None \
-                or c.local_position is None or c.thrust is None:
-            return []
-        qx, qy = self.meta.quad_start
-        tel = quad_telemetry(c.attitude, c.local_position, c.thrust.value, (qx, qy, 0.0))
-        mission = np.array([[qx, qy, self.meta.mission_alt_m, 0.0, 0.0, 0.0, 0.0]])
-        inp = cc.CoreInputs(quad=tel, rover=self._rover,
-                            role=np.array([role]), quad_mission=mission)
-        out = self.core.step(inp, now_s)
-        self.steps += 1
-        sp = out.quad_setpoint[0] - np.array([qx, qy, 0.0, 0.0, 0.0, 0.0, 0.0])
-        msg = encode_setpoint(sp, c.attitude.time_boot_ms, self.meta.personality,
-                              self.meta.autopilot_source)
-        return [self.codec.encode(msg)]
+        if role is not None and t0 - 1e-9 <= now_s < t1 - 1e-9 and c.attitude is not None \
+                and c.local_position is not None and c.thrust is not None:
+            qx, qy = self.meta.quad_start
+            tel = quad_telemetry(c.attitude, c.local_position, c.thrust.value, (qx, qy, 0.0))
+            mission = np.array([[qx, qy, self.meta.mission_alt_m, 0.0, 0.0, 0.0, 0.0]])
+            inp = cc.CoreInputs(quad=tel, rover=self._rover,
+                                role=np.array([role]), quad_mission=mission)
+            out = self.core.step(inp, now_s)
+            self.steps += 1
+            self.link.send_setpoint(out.quad_setpoint[0], now_s, (qx, qy, 0.0))
+        sent = list(self._sent)
+        self._sent.clear()
+        return sent
 
 
 # --- golden scripts ------------------------------------------------------------------------
@@ -373,16 +408,35 @@ _PX4_STREAMS = [  # (msg id, interval µs; -1 = off): keep the per-tick ones, th
     (31, -1), (331, -1), (105, -1), (74, -1), (24, -1), (32, 20000), (30, 20000),
     (83, 100000), (33, 1e6), (1, 1e6), (85, 500000), (245, 500000),
 ]
-_AP_STREAMS = [(30, 20000), (32, 20000), (83, 100000), (1, 1e6), (33, 1e6), (85, 500000)]
+_AP_STREAMS = [(30, 20000), (32, 20000), (83, 100000), (1, 1e6), (33, 1e6), (85, 500000),
+               (105, -1), (24, -1), (147, -1)]   # the link's RAW_SENSORS / EXTENDED_STATUS extras
 
+def _intent(intent: Intent, takeoff_alt_m: float | None = None) -> tuple[str, Intent,
+                                                                       float | None]:
+    return ("intent", intent, takeoff_alt_m)
+
+
+# The supervisor's decisions, executed through the companion's MavlinkLink (CompanionReplica):
+# "intent" -> MavlinkLink.request (its per-autopilot commands), "command" -> its
+# CommandSender (one id at a time, each waits for its ACK), "param"/"set_mode" -> sent as is.
+# The stream requests and the 1 Hz HEARTBEAT are the link's own (MavlinkLink.service); the
+# extra SET_MESSAGE_INTERVALs thin the default streams so that the files stay small.
 _PX4_SCRIPT: list[tuple[float, Any]] = [
     *[(0.02 * (i + 1), _interval(m, us)) for i, (m, us) in enumerate(_PX4_STREAMS)],
     (0.30, ("param", b"COM_DISARM_LAND", 0.5, _REAL32)),
     (0.32, ("param", b"MPC_LAND_SPEED", 1.5, _REAL32)),
-    (0.40, _cmd(400, 1.0)),
-    (0.60, _cmd(22, pad=NAN)),
-    (3.20, _cmd(176, 1.0, 6.0, 0.0)),
+    (0.40, _intent(Intent.ARM)),
+    (0.60, _intent(Intent.TAKEOFF, 2.5)),
+    (3.20, _intent(Intent.CONTROL_MODE)),
     (6.00, _cmd(21, pad=NAN))]
+
+_AP_SCRIPT: list[tuple[float, Any]] = [
+    *[(0.02 * (i + 1), _interval(m, us)) for i, (m, us) in enumerate(_AP_STREAMS)],
+    (0.30, ("param", b"LAND_SPEED", 150.0, _INT32)),
+    (0.34, _intent(Intent.CONTROL_MODE)),   # ArduCopter takes off only from GUIDED
+    (0.50, _intent(Intent.ARM)),
+    (0.70, _intent(Intent.TAKEOFF, 2.5)),
+    (6.00, _cmd(176, 1.0, 9.0))]            # DO_SET_MODE LAND
 
 GOLDEN: Mapping[str, tuple[TraceMeta, list[tuple[float, Any]]]] = {
     "px4_takeoff_offboard_land": (
@@ -409,18 +463,23 @@ GOLDEN: Mapping[str, tuple[TraceMeta, list[tuple[float, Any]]]] = {
                         "Participant and the Arbiter (numpy default_rng(loss_seed)); dropped "
                         "messages are recorded with delivered=0"),
         _PX4_SCRIPT),
+    "ardupilot_role_swap": (
+        TraceMeta(personality="ardupilot", seed=0, setpoint_window_s=(3.0, 6.0),
+                  mission_alt_m=3.0, duration_s=6.5, arbiter_file="ardupilot_role_swap.arb",
+                  role_switch_s=4.5,
+                  notes="ArduCopter personality, the ardupilot_guided_takeoff_land script to "
+                        "6.5 s (GUIDED, arm, NAV_TAKEOFF 2.5 m, setpoints 3.0-6.0 s, "
+                        "DO_SET_MODE LAND at 6.0 s), with the role arbiter as in "
+                        "px4_role_swap: scheduled handover quad leads -> rover leads at 4.5 s; "
+                        "setpoints follow the quad participant's role (none while it holds)"),
+        _AP_SCRIPT),
     "ardupilot_guided_takeoff_land": (
         TraceMeta(personality="ardupilot", seed=0, setpoint_window_s=(3.0, 6.0),
                   mission_alt_m=3.0, duration_s=9.0,
-                  notes="ArduCopter personality: SET_MESSAGE_INTERVAL, PARAM_SET, SET_MODE "
-                        "GUIDED (ACK command 11), arm, NAV_TAKEOFF 2.5 m, setpoints from the "
+                  notes="ArduCopter personality: REQUEST_DATA_STREAM, SET_MESSAGE_INTERVAL, "
+                        "PARAM_SET, DO_SET_MODE GUIDED, arm, NAV_TAKEOFF 2.5 m, setpoints from the "
                         "companion core in GUIDED, DO_SET_MODE LAND, disarm on touchdown"),
-        [*[(0.02 * (i + 1), _interval(m, us)) for i, (m, us) in enumerate(_AP_STREAMS)],
-         (0.30, ("param", b"LAND_SPEED", 150.0, _INT32)),
-         (0.34, ("set_mode", 4)),
-         (0.50, _cmd(400, 1.0)),
-         (0.70, _cmd(22, 0, 0, 0, 0, 0, 0, 2.5)),
-         (6.00, _cmd(176, 1.0, 9.0))]),
+        _AP_SCRIPT),
     "rover_cmd_vel_odom": (
         TraceMeta(kind="rover", seed=0, odom_rate_hz=20.0, range_rate_hz=5.0, duration_s=2.5,
                   notes="rover: geometry_msgs/Twist cmd_vel at 10 Hz for 1.4 s (0.5 m/s, "
@@ -432,26 +491,14 @@ GOLDEN: Mapping[str, tuple[TraceMeta, list[tuple[float, Any]]]] = {
 ``(t_s, action)``, executed at the first tick at or after ``t_s``."""
 
 
-def _script_msgs(mav: Any, action: Any, target: tuple[int, int]) -> list[Any]:
-    what = action[0]
-    if what == "command":
-        _, command, p = action
-        return [mav.command_long_encode(target[0], target[1], command, 0, *p)]
-    if what == "param":
-        _, name, value, ptype = action
-        return [mav.param_set_encode(target[0], target[1], name, value, ptype)]
-    if what == "set_mode":
-        return [mav.set_mode_encode(target[0], modes.BaseMode.CUSTOM_MODE_ENABLED, action[1])]
-    raise ValueError(f"unknown script action {action!r}")
-
-
 def record_golden(name: str
                   ) -> tuple[TraceMeta, bytes | tuple[bytes, bytes] | list[Outgoing]]:
     """Run golden script ``name``: tlog bytes for the MAVLink traces, (tlog bytes, arbiter
     record bytes) for the role-swap traces, the rover's samples for the rover trace. Same
     code, same seed ⇒ same bytes."""
     meta, script = GOLDEN[name]
-    meta = dataclasses.replace(meta, recorded_by=f"python tools/make_golden_traces.py {name}")
+    meta = dataclasses.replace(meta, recorded_by=f"python tools/make_golden_traces.py {name}",
+                               script=name if meta.kind == "mavlink" else "")
     if meta.kind == "rover":
         return meta, _record_rover(meta, script)
     if meta.arbiter_file:
@@ -468,18 +515,18 @@ def _record_mavlink(meta: TraceMeta, script: list[tuple[float, Any]],
     sink = io.BytesIO()
     tlog = TlogWriter(sink)
     h = SitlHarness(meta)
-    comp = CompanionReplica(meta)
+    comp = CompanionReplica(meta, script)
     rng = np.random.default_rng(meta.loss_seed)
     to_arbiter: list[bytes] = []   # the rover's messages delivered, taken in at the next tick
 
     def lost() -> bool:
         return meta.loss > 0.0 and bool(rng.random() < meta.loss)
     cls = FrameClassifier()
-    pending = sorted(script, key=lambda a: a[0])
     n_ticks = round(meta.duration_s / meta.tick_s)
-    hb_due = 0.0
     for k in range(n_ticks + 1):
-        t = h.t_s
+        # the companion's (and the arbiter's) clock is k·tick (the replay's clock), not the
+        # host's accumulated sum, so the replay reproduces its decisions bit for bit
+        t = k * meta.tick_s
         t_us = h.t_ns // 1000
 
         def out(raws: list[bytes], t_us: int = t_us, t: float = t) -> None:
@@ -489,40 +536,26 @@ def _record_mavlink(meta: TraceMeta, script: list[tuple[float, Any]],
                 assert isinstance(fr, Frame)
                 comp.receive(fr, t)
 
-        def send(raws: list[bytes], t_us: int = t_us) -> None:
-            for raw in raws:
-                tlog.write(t_us, raw)
-                fr = cls.decode_frame(raw)
-                assert isinstance(fr, Frame)
-                out(h.receive(fr))
-
         out(h.tick_out())
         role: int | None = roles.ROVER_LEADS
         to_rover: list[bytes] = []
         if rig is not None:   # the companion answers, services its arbiter, then the rover
-            # the arbiter's clock is k·tick (the replay's clock), not the host's accumulated
-            # sum, so the replay reproduces its stamps bit for bit
-            t_arb = k * meta.tick_s
-            role, replies = rig.companion_tick(t_arb, t_us, to_arbiter)
+            role, replies = rig.companion_tick(t, t_us, to_arbiter)
             to_arbiter = []
             for b in replies:
                 ok = not lost()
                 rig.records.append(ArbiterRecord(t_us, ARB_TO_ROVER, ok, b))
                 if ok:
                     to_rover.append(b)
-        msgs: list[Any] = []
-        if t >= hb_due - 1e-9:
-            msgs.append(comp.codec.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                                                        mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                                        mavlink.MAV_STATE_ACTIVE))
-            hb_due += 1.0
-        while pending and pending[0][0] <= t + 1e-9:
-            msgs += _script_msgs(comp.codec.mav, pending.pop(0)[1], meta.autopilot_source)
-        for m in msgs:
-            send([comp.codec.encode(m)])
-        send(comp.tick(t, role))
+        # the companion's whole tick, then each frame to the SITL and its replies back (in
+        # the tlog after that frame: the replay feeds them after the companion's tick)
+        for raw in comp.tick(t, role):
+            tlog.write(t_us, raw)
+            fr = cls.decode_frame(raw)
+            assert isinstance(fr, Frame)
+            out(h.receive(fr))
         if rig is not None:
-            for b in rig.rover_tick(k * meta.tick_s, to_rover):
+            for b in rig.rover_tick(t, to_rover):
                 ok = not lost()
                 rig.records.append(ArbiterRecord(t_us, ARB_FROM_ROVER, ok, b))
                 if ok:
@@ -815,7 +848,7 @@ def replay(trace: Trace, against: Against = "sitl", *, float_tol: float = 0.0,
     elif against == "sitl":
         expected, produced, n_in, _ = replay_sitl(trace.records, meta)
     else:
-        expected, produced, n_in, skipped = _replay_companion(trace.records, meta)
+        expected, produced, n_in, skipped = _replay_companion(trace, meta)
     diff = pt.compare(expected, produced, float_tol=float_tol)
     return ReplayResult(diff, against, produced, expected, skipped, n_in)
 
@@ -859,86 +892,79 @@ def _replay_role_swap(trace: Trace, meta: TraceMeta, against: Against
         expected += [observe_arbiter(r) for r in recs if r.stream == ARB_FROM_ROVER]
         skipped.update(observe_arbiter(r).kind for r in recs if r.stream != ARB_FROM_ROVER)
         return _by_time(expected), _by_time(produced), n_in, skipped
-    rep = CompanionReplica(meta)
-    rig = ArbiterRig(meta)
+    return _replay_companion(trace, meta, ArbiterRig(meta))
+
+
+def _replay_companion(trace: Trace, meta: TraceMeta, rig: ArbiterRig | None = None
+                      ) -> tuple[list[pt.Observed], list[pt.Observed], int, Counter[str]]:
+    """The companion replica (with the trace's golden script: every frame of the companion
+    compared; without: its setpoints, the rest re-sent as recorded so that the sequence
+    numbers stay in step), fed the autopilot's frames on the manual clock. Within a tick the
+    autopilot's frames recorded before the companion's first are its streams (fed before
+    the companion's tick), those after are its replies (fed after), as in the recorder.
+    With ``rig`` (role-swap traces): the ArbiterHost too, fed the rover's messages that got
+    through at the tick after they were sent, its messages compared as well."""
+    script = GOLDEN[meta.script][1] if meta.script else None
+    rep = CompanionReplica(meta, script)
     cls = FrameClassifier()
     frames = [r for r in trace.records if r.is_frame]
-    inbound = [r for r in frames if r.source == meta.autopilot_source]
-    ours = [r for r in frames if r.source == meta.companion_source]
-    expected = [pt.observe_record(r) for r in ours if r.kind in rep.PRODUCES]
-    expected += [observe_arbiter(r) for r in recs if r.stream != ARB_FROM_ROVER]
-    skipped = Counter(r.kind for r in ours if r.kind not in rep.PRODUCES)
+    ap_src, our_src = meta.autopilot_source, meta.companion_source
+    ours = [r for r in frames if r.source == our_src]
+    produces = {r.kind for r in ours} if rep.scripted else rep.SETPOINTS
+    expected = [pt.observe_record(r) for r in ours if r.kind in produces]
+    skipped = Counter(r.kind for r in ours if r.kind not in produces)
+    recs = trace.arbiter or []
+    if rig is not None:
+        expected += [observe_arbiter(r) for r in recs if r.stream != ARB_FROM_ROVER]
     requests = [r for r in recs if r.stream == ARB_FROM_ROVER and r.delivered]
-    end_ns = max([r.t_ns for r in frames] + [r.t_us * 1000 for r in recs])
+    end_ns = max([r.t_ns for r in frames] + [r.t_us * 1000 for r in recs],
+                 default=meta.epoch_ns)
     tick_ns = round(meta.tick_s * 1e9)
-    scripted = [r for r in ours if r.kind not in rep.PRODUCES]
-    produced = []
-    i, j, q, k = 0, 0, 0, 0
-    n_in = 0
-    while True:
-        t_ns = meta.epoch_ns + k * tick_ns
-        t_s = k * meta.tick_s
-        while i < len(inbound) and inbound[i].t_ns < t_ns + tick_ns:
-            item = inbound[i].item
-            assert isinstance(item, Frame)
-            rep.receive(item, t_s)
-            i += 1
-        got = []
-        while q < len(requests) and requests[q].t_us * 1000 < t_ns:
-            got.append(requests[q].payload)
-            q += 1
-        n_in += len(got)
-        mark = len(rig.records)
-        role, replies = rig.companion_tick(t_s, t_ns // 1000, got)
-        produced += [observe_arbiter(r) for r in rig.records[mark:]]
-        produced += [observe_arbiter(ArbiterRecord(t_ns // 1000, ARB_TO_ROVER, True, b))
-                     for b in replies]
-        while j < len(scripted) and scripted[j].t_ns < t_ns + tick_ns:
-            item = scripted[j].item
-            assert isinstance(item, Frame)
-            rep.codec.encode(item.msg)
-            j += 1
-        produced += _frames_of(rep.tick(t_s, role), t_ns, cls)
-        if t_ns >= end_ns:
-            break
-        k += 1
-    return _by_time(expected), _by_time(produced), i + n_in, skipped
-
-
-def _replay_companion(records: Sequence[pt.TraceRecord], meta: TraceMeta
-                      ) -> tuple[list[pt.Observed], list[pt.Observed], int, Counter[str]]:
-    rep = CompanionReplica(meta)
-    cls = FrameClassifier()
-    frames = [r for r in records if r.is_frame]
-    inbound = [r for r in frames if r.source == meta.autopilot_source]
-    ours = [r for r in frames if r.source == meta.companion_source]
-    expected = [pt.observe_record(r) for r in ours if r.kind in rep.PRODUCES]
-    skipped = Counter(r.kind for r in ours if r.kind not in rep.PRODUCES)
-    end_ns = max((r.t_ns for r in frames), default=meta.epoch_ns)
-    tick_ns = round(meta.tick_s * 1e9)
-    # What the replica does not produce (heartbeats, the scripted commands: the companion
-    # process's supervisor) is re-sent as recorded, so the sequence numbers stay in step.
-    scripted = [r for r in ours if r.kind not in rep.PRODUCES]
     produced: list[pt.Observed] = []
-    i, j, k = 0, 0, 0
+    i, q, k, n_in = 0, 0, 0, 0
     while True:
         t_ns = meta.epoch_ns + k * tick_ns
         t_s = k * meta.tick_s
-        while i < len(inbound) and inbound[i].t_ns < t_ns + tick_ns:
-            item = inbound[i].item
-            assert isinstance(item, Frame)
-            rep.receive(item, t_s)
-            i += 1
-        while j < len(scripted) and scripted[j].t_ns < t_ns + tick_ns:
-            item = scripted[j].item
-            assert isinstance(item, Frame)
-            rep.codec.encode(item.msg)
+        j = i
+        while j < len(frames) and frames[j].t_ns < t_ns + tick_ns:
             j += 1
-        produced += _frames_of(rep.tick(t_s), t_ns, cls)
+        now = frames[i:j]
+        i = j
+        split = next((n for n, r in enumerate(now) if r.source == our_src), len(now))
+        for r in now[:split]:
+            if r.source == ap_src:
+                assert isinstance(r.item, Frame)
+                rep.receive(r.item, t_s)
+                n_in += 1
+        role: int | None = roles.ROVER_LEADS
+        if rig is not None:
+            got = []
+            while q < len(requests) and requests[q].t_us * 1000 < t_ns:
+                got.append(requests[q].payload)
+                q += 1
+            n_in += len(got)
+            mark = len(rig.records)
+            role, replies = rig.companion_tick(t_s, t_ns // 1000, got)
+            produced += [observe_arbiter(r) for r in rig.records[mark:]]
+            produced += [observe_arbiter(ArbiterRecord(t_ns // 1000, ARB_TO_ROVER, True, b))
+                         for b in replies]
+        if not rep.scripted:
+            for r in now:
+                if r.source == our_src and r.kind not in produces:
+                    assert isinstance(r.item, Frame)
+                    rep.resend(r.item)
+        produced += _frames_of(rep.tick(t_s, role), t_ns, cls)
+        for r in now[split:]:
+            if r.source == ap_src:
+                assert isinstance(r.item, Frame)
+                rep.receive(r.item, t_s)
+                n_in += 1
         if t_ns >= end_ns:
             break
         k += 1
-    return expected, produced, len(inbound), skipped
+    if rig is not None:
+        return _by_time(expected), _by_time(produced), n_in, skipped
+    return expected, produced, n_in, skipped
 
 
 def _replay_rover(records: Sequence[pt.TraceRecord], meta: TraceMeta
@@ -1127,7 +1153,6 @@ __all__ = [
     "conformance_markdown",
     "decode_arbiter_records",
     "encode_arbiter_records",
-    "encode_setpoint",
     "guess_meta",
     "load_trace",
     "meta_path",

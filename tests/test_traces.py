@@ -53,6 +53,12 @@ def test_golden_trace_replays_identically(name, against, capsys):
     assert res.diff.identical and res.diff.n_diffs == 0
     n = sum(c.expected for c in res.diff.counts.values())
     assert n == len(res.produced) > 100
+    if against == "companion":
+        # the companion's MavlinkLink produces every frame of the companion: the golden
+        # script's commands, the link's own HEARTBEAT and stream requests, the setpoints
+        assert not res.skipped
+        assert {"HEARTBEAT", "COMMAND_LONG", "SET_POSITION_TARGET_LOCAL_NED"} <= set(
+            res.diff.counts)
 
 
 def test_golden_traces_content_is_what_the_readme_says():
@@ -70,7 +76,7 @@ def test_golden_traces_content_is_what_the_readme_says():
         assert len(sp) == 150   # 3 s of core setpoints at 50 Hz
         assert tr.tlog_stats is not None and tr.tlog_stats.bad_frames == 0
     total = sum(f.stat().st_size for f in GOLDEN_DIR.rglob("*") if f.is_file())
-    assert total < 400_000
+    assert total < 500_000   # seven traces of seconds each (≈ 430 KB)
 
 
 @pytest.mark.parametrize("name", MAVLINK_GOLDEN)
@@ -117,6 +123,46 @@ def test_mutated_setpoint_encoder_fails_the_companion_replay(monkeypatch, capsys
     # The tolerance is an absolute float bound: 1e-2 m covers the 0.1 % scale, 1e-5 does not.
     assert st.replay(st.load_trace(path), "companion", float_tol=1e-2).diff.ok
     assert not st.replay(st.load_trace(path), "companion", float_tol=1e-5).diff.ok
+
+
+def test_companion_replay_drives_the_companion_process_link(monkeypatch):
+    """The replica's setpoints are MavlinkLink.send_setpoint's (the process's adapter, on the
+    in-memory transport), one call per recorded setpoint; no second encoder."""
+    from companion.mavlink_link import MavlinkLink
+    calls = []
+    real = MavlinkLink.send_setpoint
+
+    def counting(self, *a, **k):
+        calls.append(a[1])
+        return real(self, *a, **k)
+    monkeypatch.setattr(MavlinkLink, "send_setpoint", counting)
+    res = st.replay(st.load_trace(_golden("ardupilot_guided_takeoff_land")), "companion")
+    assert res.diff.identical
+    assert len(calls) == res.diff.counts["SET_POSITION_TARGET_LOCAL_NED"].expected == 150
+    assert not hasattr(st, "encode_setpoint")
+
+
+def test_mutated_stream_request_fails_the_companion_replay(monkeypatch):
+    """A copy of the link's stream_requests with one line changed (EXTENDED_SYS_STATE at
+    10 Hz instead of 5 Hz): what the process puts on the wire changed, the replay says
+    which COMMAND_LONG and which param."""
+    from companion import mavlink_link
+    src = inspect.getsource(mavlink_link.stream_requests)
+    old = "(MSG_ATTITUDE_TARGET, us), (MSG_EXTENDED_SYS_STATE, 2e5))]"
+    assert src.count(old) == 1
+    ns = dict(vars(mavlink_link))
+    exec(compile(src.replace(old, old.replace("2e5", "1e5")), "<mutated stream_requests>",
+                 "exec"), ns)
+    monkeypatch.setattr(mavlink_link, "stream_requests", ns["stream_requests"])
+    # ArduPilot streams nothing until asked, so the link's request is always in its trace
+    res = st.replay(st.load_trace(_golden("ardupilot_guided_takeoff_land")), "companion")
+    assert not res.diff.ok
+    assert res.diff.fields_by_kind() == {"COMMAND_LONG": {"param2": 1}}
+    d = res.diff.first
+    assert d is not None and (d.kind, d.field, d.expected, d.produced) == \
+        ("COMMAND_LONG", "param2", 200000.0, 100000.0)
+    assert "first divergence: COMMAND_LONG[" in res.report() and ": param2: recorded " \
+        "200000.0, produced 100000.0" in res.report()
 
 
 def test_mutated_trace_fails_the_sitl_replay(tmp_path):

@@ -12,6 +12,7 @@ releases on revoke.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import itertools
 import shutil
 from pathlib import Path
@@ -20,11 +21,12 @@ import pytest
 
 from companion.core import roles
 from protocols import arbiter as arb
+from protocols.mavlink import modes, setpoints
 from sitl import traces as st
 from sitl.__main__ import main as sitl_main
 
 GOLDEN_DIR = Path(__file__).resolve().parent / "traces"
-SWAP = ["px4_role_swap", "px4_handover_packet_loss"]
+SWAP = ["px4_role_swap", "px4_handover_packet_loss", "ardupilot_role_swap"]
 
 
 def _golden(name: str) -> Path:
@@ -80,6 +82,17 @@ def test_role_swap_content_is_what_the_readme_says(name):
     holds; the lossy trace drops messages both ways and hands over later."""
     tr = st.load_trace(_golden(name))
     assert tr.meta is not None and tr.tlog_stats is not None and tr.tlog_stats.bad_frames == 0
+    ap = tr.meta.personality
+    hb = [r.item.msg for r in tr.records if r.kind == "HEARTBEAT" and r.source == (1, 1)]
+    seen = st._transitions([modes.decode_custom_mode(ap, m.custom_mode) for m in hb])
+    assert seen == {"px4": ["AUTO.LOITER", "AUTO.TAKEOFF", "AUTO.LOITER", "OFFBOARD"],
+                    "ardupilot": ["STABILIZE", "GUIDED", "LAND"]}[ap], seen
+    # the landing command at 6.0 s is accepted (PX4's next 1 Hz HEARTBEAT is after the end;
+    # ArduPilot sends one at the mode change)
+    acks = [(round(r.t_s - st.GOLDEN_EPOCH_US / 1e6, 2), r.item.msg.command, r.item.msg.result)
+            for r in tr.records if r.kind == "COMMAND_ACK"]
+    assert acks[-1] == (6.0, {"px4": 21, "ardupilot": 176}[ap], 0), acks[-3:]
+    assert all(res == 0 for _, _, res in acks), acks
     to_rover = _msgs(tr, st.ARB_TO_ROVER)
     grants = st._transitions([(m.epoch, m.leader) for _, _, m in to_rover
                               if isinstance(m, arb.Reply) and m.leader is not arb.Leader.NOBODY])
@@ -148,6 +161,29 @@ def test_flipped_epoch_in_a_recorded_reply_fails_the_replay(tmp_path, capsys):
     assert not res.diff.ok and res.diff.first is not None
     assert res.diff.first.kind == "rover->arbiter Request"
     assert res.diff.first.field == "epoch_seen"
+
+
+def test_mutated_setpoint_encoder_fails_the_ardupilot_role_swap_replay(capsys, monkeypatch):
+    """A copy of the setpoint encoder with one line changed (yaw + 1 mrad): the ArduPilot
+    role-swap replay against the companion names SET_POSITION_TARGET_LOCAL_NED and yaw; the
+    arbiter messages stay identical."""
+    src = inspect.getsource(setpoints.position_target_local_ned)
+    line = "        yaw or 0.0,\n"
+    assert src.count(line) == 1
+    ns = dict(vars(setpoints))
+    exec(compile(src.replace(line, "        (yaw or 0.0) + 0.001,\n"),
+                 "<mutated position_target_local_ned>", "exec"), ns)
+    monkeypatch.setattr(setpoints, "position_target_local_ned", ns["position_target_local_ned"])
+    path = _golden("ardupilot_role_swap")
+    assert sitl_main(["replay", str(path), "--against", "companion"]) == 1
+    out = capsys.readouterr().out
+    assert "DIFFERENT" in out
+    assert ("first divergence: SET_POSITION_TARGET_LOCAL_NED[0] at t=1767225603.000000 s: "
+            "yaw: recorded 1.5707963705062866, produced 1.5717962980270386") in out
+    res = st.replay(st.load_trace(path), "companion")
+    assert res.diff.fields_by_kind() == {"SET_POSITION_TARGET_LOCAL_NED": {"yaw": 140}}
+    assert all(c.identical == c.expected > 0 for k, c in res.diff.counts.items()
+               if k.startswith(("arbiter->", "quad->")))
 
 
 def test_arbiter_record_file_round_trip_and_refusals():

@@ -1,6 +1,7 @@
 """``skyleash-sitl replay TRACE [--against sitl|companion]``: feed a recorded trace's inbound
-side into the SITL's autopilot (or rover) emulation, or into the companion core, on a manual
-clock, and compare what it produces with the recorded outbound side (``docs/traces.md``).
+side into the SITL's autopilot (or rover) emulation, or into the companion (its control core
+and its own MAVLink adapter, ``companion.mavlink_link.MavlinkLink``), on a manual clock, and
+compare what it produces with the recorded outbound side (``docs/traces.md``).
 
 Exit status: 0 when identical (or, with ``--float-tol``, equal within it), 1 when different,
 2 when the trace cannot be read or replayed.
@@ -22,7 +23,7 @@ def add_parser(sub: Any) -> None:
                    "TRACE's sidecar NAME.meta.json, else guessed (autopilot from HEARTBEAT)")
     p.add_argument("--against", choices=("sitl", "companion"), default="sitl",
                    help="which side to rebuild: the SITL (fed the peer's frames) or the "
-                   "companion core (fed the autopilot's frames)")
+                   "companion: core + its MavlinkLink in memory (fed the autopilot's frames)")
     p.add_argument("--float-tol", type=float, default=0.0, metavar="ABS",
                    help="accept float fields differing by at most this much (0: exact)")
     p.add_argument("--max-lines", type=int, default=20, help="differences to print")
