@@ -87,8 +87,15 @@ def typestore() -> Typestore:
 
 
 def type_hash_rihs01(typename: str) -> str:
-    """RIHS01 type hash of a ROS 2 message type, e.g. ``"RIHS01_9c45…8d2a"`` for Twist."""
-    return typestore().hash_rihs01(typename)
+    """RIHS01 type hash of a ROS 2 message type, e.g. ``"RIHS01_9c45…8d2a"`` for Twist.
+
+    Raises :class:`LocalProtocolError` for a type the Jazzy store does not define (rosbags
+    raises a bare ``KeyError``; fuzzing found it escaping from ``rmw_zenoh_key``).
+    """
+    try:
+        return typestore().hash_rihs01(typename)
+    except KeyError as exc:
+        raise LocalProtocolError(f"unknown ROS 2 message type {typename!r}") from exc
 
 
 # --- our side: typed values ------------------------------------------------------------------

@@ -419,15 +419,17 @@ class Codec:
         (corrupt regions and unknown-id frames). A partial frame is kept for next time."""
         return self._counted(self._scanner.feed(data))
 
-    def reset(self) -> list[BadFrame]:
+    def reset(self) -> list[Event]:
         """End of a datagram (or of the stream): settle what is buffered and start afresh.
 
         Buffered bytes that cannot complete a frame become a TRUNCATED bad frame; an
         unknown-id frame that ends exactly at the boundary is accepted as such. Returns
-        these bad frames (they are counted in :attr:`stats` too). A complete known frame
-        was already returned by the previous call, so none is lost here.
+        every event this produces (counted in :attr:`stats` too), **known frames
+        included**: a damaged header whose length runs past the boundary held back the
+        intact frames behind it, and they are decoded only now (fuzzing found that they
+        were counted but dropped).
         """
-        return [ev for ev in self._counted(self._scanner.finish()) if isinstance(ev, BadFrame)]
+        return self._counted(self._scanner.finish())
 
     @property
     def buffered_bytes(self) -> int:
