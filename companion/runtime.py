@@ -249,6 +249,8 @@ class Runtime:
         # the core drives
         if self.cfg.mission_start_s is not None:
             self.mission_t_s = max(0.0, vt - self.cfg.mission_start_s)
+            self._pre_mission_t = vt - self.cfg.mission_start_s if vt < \
+                self.cfg.mission_start_s else None
         elif self._last_vehicle_t is not None and prev_state is sv.State.ACTIVE \
                 and d.state is sv.State.ACTIVE:
             self.mission_t_s += max(0.0, vt - self._last_vehicle_t)
@@ -314,9 +316,12 @@ class Runtime:
                 return
             tel = quad_telemetry(c.attitude, c.local_position, self._thrust(now),
                                  self.cfg.origin_enu_m)
+            pre = self._pre_mission_t   # before --mission-start: the follower holds
             inp = cc.CoreInputs(quad=tel, rover=odom.odom,
                                 role=np.array([self._role], dtype=np.int64),
-                                quad_mission=self.mission.quad_row(self.mission_t_s)[None])
+                                quad_mission=self.mission.quad_row(
+                                    self.mission_t_s if pre is None else pre)[None],
+                                hold_follower=pre is not None)
             out = self.core.step(inp, self.vehicle_time(now))
             t1 = time.perf_counter()
             self._last_out = out
@@ -400,6 +405,9 @@ class Runtime:
             time.sleep(LOCKSTEP_POLL_S)
 
     _odom_each_tick = True
+    _pre_mission_t: float | None = None
+    """Mission time [s] while it is still negative (``--mission-start`` not reached), else
+    None."""
     _odom_used_ns: int | None = None
 
     def run(self) -> int:

@@ -259,7 +259,11 @@ def load(name_or_path: str) -> Scenario:
 
 def mission_row(sc: Scenario, t_s: float) -> F64:
     """The quad leader's setpoint row ``(7,)`` at ``t_s``: its path, the scenario's altitude,
-    zero yaw — ENU [x y z vx vy vz yaw]."""
+    zero yaw — ENU [x y z vx vy vz yaw]. Before the mission (``t_s < 0``) the path's start at
+    rest: the pair waits there (no velocity feed-forward toward a path not yet begun)."""
+    if t_s < 0.0:
+        pos, _ = sc.quad_path.at(0.0)
+        return np.array([pos[0], pos[1], sc.quad_altitude_m, 0.0, 0.0, 0.0, 0.0])
     pos, vel = sc.quad_path.at(t_s)
     return np.array([pos[0], pos[1], sc.quad_altitude_m, vel[0], vel[1], 0.0, 0.0])
 

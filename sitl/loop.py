@@ -104,6 +104,8 @@ def apply_overrides(wp: WorldParams, cp: cc.CoreParams,
             wp, cp = replace_dotted(wp, key, value), replace_dotted(cp, key, value)
         elif head in WORLD_ONLY:
             wp = replace_dotted(wp, key, value)
+        elif head == "gate":   # the semantic gate's envelope (protocols.gate): not a loop's
+            continue
         else:
             cp = replace_dotted(cp, key, value)
     return wp, cp
@@ -205,14 +207,17 @@ def run(sc: scenario.Scenario, wp: WorldParams, cp: cc.CoreParams, *, batch: int
             role = roles.scheduled_role(t, sc.roles.switch_times_s, sc.roles.initial_role, batch)
         else:
             role = roles.obstacle_role(scenario.obstacle_detected(x[:, world.ROVER_XY], sc))
-        mission = np.broadcast_to(mission_row(sc, t), (batch, 7)).copy()
-        inp = cc.CoreInputs(quad=tel_q, rover=tel_r, role=role, quad_mission=mission)
+        mission = np.broadcast_to(mission_row(sc, k * dt_c if k < 0 else t), (batch, 7)).copy()
+        inp = cc.CoreInputs(quad=tel_q, rover=tel_r, role=role, quad_mission=mission,
+                            hold_follower=k < 0)
         if on_tick is not None:
             on_tick(t, inp)
         if state is None:
             state = cc.initial_state(d, inp, t)
         state, out = cc.step(state, inp, t, d)
         rp, rv = sc.rover_path.at(t)
+        if k < 0:   # before the mission a leading rover waits at its path's start
+            rv = np.zeros_like(rv)
         rover_cmd = np.where(out.rover_cmd_active[:, None], out.rover_cmd,
                              rover_leader_command(tel_r, rp, rv, cp))
         if k >= 0:

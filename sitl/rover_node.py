@@ -475,7 +475,10 @@ class RoverCore:
         self.leader = leader
         if leader:
             assert self.scenario is not None
-            p, v = self.scenario.rover_path.at(max(0.0, now_s - self.params.mission_start_s))
+            t_mission = now_s - self.params.mission_start_s
+            p, v = self.scenario.rover_path.at(max(0.0, t_mission))
+            if t_mission < 0.0:   # before the mission: wait at the path's start (sitl.loop too)
+                v = np.zeros_like(v)
             cmd = rover_leader_command(odom, p, v, self._core_params)
         elif hold:
             cmd = np.zeros((1, 2))

@@ -275,7 +275,7 @@ def test_core_sees_only_telemetry_shaped_inputs():
     seen: list[cc.CoreInputs] = []
     r = loop.run(sc, wp, cc.CoreParams(), on_tick=lambda t, inp: seen.append(inp))
     assert {f.name for f in dataclasses.fields(cc.CoreInputs)} == {
-        "quad", "rover", "role", "quad_mission"}
+        "quad", "rover", "role", "quad_mission", "hold_follower"}
     for inp in seen:
         assert type(inp.quad) is QuadTelemetry and type(inp.rover) is RoverOdometry
     pos_in = np.stack([inp.quad.pos_m for inp in seen])
@@ -317,3 +317,30 @@ def test_bad_core_parameters_refused():
 
 def test_eso_state_layout_matches_model():
     assert eso.FORCE == slice(12, 15) and m.N_STATE == 12
+
+
+def test_hold_follower_before_the_mission_then_a_continuous_start():
+    """``hold_follower`` (the pre-mission phase of both loops): the rover follower gets zero
+    velocity and its admittance reference is its odometry at every held tick, the quad's
+    setpoint is the mission row at rest; on release the first reference is the held pose (no
+    jump), and the rover's heading after a 20 s pre-roll is the one it started with (it
+    drifted to the opposite heading when it followed the hovering quad's pulls)."""
+    sc = dataclasses.replace(scenario.load("circle"), duration_s=2.0)
+    wp, cp = WorldParams(), cc.CoreParams()
+    seen: list[tuple[float, cc.CoreInputs]] = []
+    r = loop.run(sc, wp, cp, pre_roll_s=20.0, on_tick=lambda t, inp: seen.append((t, inp)))
+    held = [inp for _, inp in seen if inp.hold_follower]
+    assert len(held) == 1000 and not seen[-1][1].hold_follower
+    assert all(float(np.abs(inp.quad_mission[0, 3:6]).max()) == 0.0 for inp in held)
+    d = cc.design(cp)
+    st = cc.initial_state(d, held[0], -20.0)
+    for k, inp in enumerate(held):
+        st, out = cc.step(st, inp, -20.0 + 0.02 * k, d)
+        assert np.all(out.rover_cmd == 0.0) and bool(out.rover_cmd_active[0])
+        np.testing.assert_allclose(out.follower_ref_m, inp.rover.pos_m, atol=1e-12)
+        np.testing.assert_array_equal(out.quad_setpoint, inp.quad_mission)
+    first = next(inp for _, inp in seen if not inp.hold_follower)
+    _, out = cc.step(st, first, 0.0, d)
+    assert np.linalg.norm(out.follower_ref_m - held[-1].rover.pos_m) < 1e-2   # one tick of motion
+    yaw0 = float(r.rover_yaw_rad.reshape(-1)[0])
+    assert abs(yaw0) < 0.05, yaw0

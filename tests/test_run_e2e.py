@@ -44,10 +44,9 @@ def test_run_circle_over_sockets_matches_in_process(tmp_path, autopilot, in_proc
           f"{in_process['rms_m']:.4f} m ({100 * rel:.1f} %); sync R {m['sync_index']:.4f} vs "
           f"{in_process['sync_index']:.4f}; handover jump {m['handover_jump_m']} m; "
           f"wall {doc['wall_time_s']:.0f} s; companion compute {doc.get('companion_compute_us')}")
-    # measured 1.1–5 % (PX4), 7.6 % (ArduPilot): the arbiter's handover (0.1–0.2 s after the
-    # scheduled switch, wall-clock paced) and the personality's takeoff differ from the
-    # in-process loop's instant switch; the 2 % is not met yet
-    assert rel < 0.10
+    # measured 1.2 % (PX4), 0.7 % (ArduPilot): what is left is the arbiter's handover (0.1–0.2 s
+    # after the scheduled switch, wall-clock paced) against the in-process instant switch
+    assert rel < 0.02
     assert abs(m["sync_index"] - in_process["sync_index"]) < 0.01
     assert m["role_switches"] == 1 and max(m["handover_jump_m"]) < 0.05
     for name in ("quad.tlog", "companion.tlog"):

@@ -104,6 +104,14 @@ class CoreInputs:
     quad_mission: F64
     """The quad leader's path at ``now`` ``(batch, 7)``: [x y z vx vy vz yaw] ENU; its z and
     yaw are also the follower quad's altitude and heading references."""
+    hold_follower: bool = False
+    """The mission has not started: the follower holds (the rover zero velocity; the quad the
+    mission row, its start) while the ESO runs, and the follower's admittance and leader
+    estimate are re-initialised at its pose every tick, so the follow starts bumpless from
+    wherever the pair is when this goes False. Both loops set it before mission time 0 (the
+    in-process loop's pre-roll, the companion before ``--mission-start``): a follower that
+    tracked the tether's small pre-mission pulls drifted (a rover ended up reversed after a
+    long hover) and started the mission from a state the other loop did not share."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -210,6 +218,8 @@ def step(state: CoreState, inp: CoreInputs, now_s: float,
     f_follower = np.where(quad_follows[:, None], f_quad, -f_quad)
     pos_f, vel_f = _follower_kinematics(inp, role)
     switched = role != state.role
+    if inp.hold_follower:   # pre-mission: re-initialise the follower every tick (see CoreInputs)
+        switched = np.ones_like(switched)
     any_switch = bool(switched.any())   # the resets below are built only at a switch
     # 3. leader estimate (restarted at a switch: the follower, and the force's sign, changed)
     meas = estimators.measure(f_follower, pos_f, p.tether, p.estimator)
@@ -218,7 +228,7 @@ def step(state: CoreState, inp: CoreInputs, now_s: float,
     est, leader_pos, leader_vel = estimators.step(est, meas, p.estimator, p.control_dt_s)
     # 4. follower admittance (eqs. 40–41)
     adm_state = state.adm
-    if p.handover == "bumpless" and any_switch:
+    if (p.handover == "bumpless" and any_switch) or inp.hold_follower:
         # the new follower's reference starts where its command was: the last setpoint for the
         # quad (its autopilot sees no step), the odometry for the velocity-commanded rover
         start_pos = np.where(quad_follows[:, None], state.quad_sp[:, 0:2], pos_f[:, :2])
@@ -248,13 +258,15 @@ def step(state: CoreState, inp: CoreInputs, now_s: float,
     follow_sp = inp.quad_mission.copy()
     follow_sp[:, 0:2] = ref_pos
     follow_sp[:, 3:5] = ref_vel if p.quad_velocity_feedforward else 0.0
+    if inp.hold_follower:
+        follow_sp = inp.quad_mission.copy()
     quad_sp = np.where(quad_follows[:, None], follow_sp, leader_sp)
     # 5b. the rover follows the admittance velocity (eq. 47) when the quad leads
     vel_cmd = ref_vel + p.rover_position_gain_1_s * (ref_pos - inp.rover.pos_m)
     twist = rover.twist_from_planar_velocity(vel_cmd, inp.rover.yaw_rad, p.rover,
                                              allow_reverse=p.rover_allow_reverse)
     rover_active = quad_leads
-    rover_cmd = np.where(rover_active[:, None], twist, 0.0)
+    rover_cmd = np.where(rover_active[:, None] & (not inp.hold_follower), twist, 0.0)
     new_state = CoreState(eso_x=eso_x, eso_u=eso_u, adm=adm_state, est=est, m28=m28_state,
                           role=role.copy(), quad_sp=quad_sp, t_s=now_s)
     out = CoreOutputs(quad_setpoint=quad_sp, rover_cmd=rover_cmd, rover_cmd_active=rover_active,
