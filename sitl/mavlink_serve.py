@@ -219,6 +219,10 @@ class ServeStats:
     tx: int = 0
     wall_s: float = 0.0
     sim_s: float = 0.0
+    lockstep_wall_s: float = 0.0
+    """Wall time of the ticks run engaged in lockstep (the loop's own speed, without the
+    real-time phases before the client answers)."""
+    lockstep_sim_s: float = 0.0
 
 
 class Server:
@@ -368,6 +372,7 @@ class Server:
                 if duration_s is not None and self.t_s - sim0 >= duration_s - 1e-9:
                     status = ExitStatus.DURATION
                     break
+                it0, was_engaged = time.monotonic(), engaged
                 self._tick_out()
                 self._poll(0.0)
                 if self.lockstep and engaged:
@@ -403,6 +408,9 @@ class Server:
                         self.stats.overruns += 1
                         next_wall = time.monotonic()
                 self._advance()
+                if was_engaged and engaged:
+                    self.stats.lockstep_wall_s += time.monotonic() - it0
+                    self.stats.lockstep_sim_s += self.tick_dt_s
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
@@ -415,8 +423,13 @@ class Server:
         rtf = st.sim_s / st.wall_s if st.wall_s > 0 else float("nan")
         refused = {k: v for k, v in self.ap.stats.items() if k.startswith("refused")}
         bad = sum(lk.bad_frames for lk in self.links)
+        unknown = sum(lk.unknown_ids for lk in self.links)
+        lrtf = (st.lockstep_sim_s / st.lockstep_wall_s if st.lockstep_wall_s > 0
+                else float("nan"))
         return (f"{st.sim_s:.2f} s simulated in {st.wall_s:.2f} s wall (real-time factor "
-                f"{rtf:.2f}); {st.ticks} ticks, {st.overruns} overruns, rx {st.rx}, tx {st.tx}, "
+                f"{rtf:.2f}); in lockstep {st.lockstep_sim_s:.2f} s simulated in "
+                f"{st.lockstep_wall_s:.2f} s wall (real-time factor {lrtf:.2f}); {st.ticks} "
+                f"ticks, {st.overruns} overruns, rx {st.rx}, tx {st.tx}, "
                 f"bad frames {bad}, lockstep timeouts {st.lockstep_timeouts}, refusals "
                 f"{sum(refused.values())} {refused}" + self._signing_summary())
 

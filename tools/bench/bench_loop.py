@@ -5,9 +5,12 @@
 
 Measures the real-time factor (simulated seconds per wall second) of the in-process closed loop
 (world + core, no sockets) and of ``skyleash-sitl run`` (SITL and companion as processes over
-MAVLink and Zenoh, lockstep; simulated time from boot to the mission's end over the whole wall
-time, start-up included), their ratio, and the companion's per-tick compute (telemetry →
-core inputs → core step; median, p99, max, late ticks) from the companion's own summary line.
+MAVLink and Zenoh, lockstep) twice: the lockstep loop itself (the ticks the SITL ran engaged in
+lockstep, from its summary line: the issue's goal) and the whole run (simulated time from boot
+to the mission's end over the whole wall time, process start-up, connection and the real-time
+phase before the companion answers included), their ratios to in-process, and the
+companion's per-tick compute (telemetry → core inputs → core step; median, p99, max, late
+ticks) from the companion's own summary line.
 Writes the numbers to ``--out`` (JSON) and prints them.
 """
 
@@ -33,6 +36,7 @@ from sitl.run import DEFAULT_MISSION_START_S, run_end_to_end  # noqa: E402
 SUMMARY = re.compile(r"(\d+) ticks, (\d+) core ticks; compute median (\d+) us, p99 (\d+) us, "
                      r"max (\d+) us; with output median (\d+) us, p99 (\d+) us, max (\d+) us; "
                      r"(\d+) late")
+LOCKSTEP = re.compile(r"in lockstep ([\d.]+) s simulated in ([\d.]+) s wall")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -59,6 +63,10 @@ def main(argv: list[str] | None = None) -> int:
         doc = run_end_to_end(args.scenario, out, autopilot=args.autopilot, figures=False,
                              progress=None)
         log = (out / "companion.log").read_text(errors="replace")
+        slog = (out / "serve.log").read_text(errors="replace")
+    ls = LOCKSTEP.findall(slog)
+    lock_sim, lock_wall = (float(ls[-1][0]), float(ls[-1][1])) if ls else (0.0, 0.0)
+    lock_rtf = lock_sim / lock_wall if lock_wall > 0 else float("nan")
     sim_s = DEFAULT_MISSION_START_S + sc.duration_s
     sockets_rtf = sim_s / doc["wall_time_s"]
     m = SUMMARY.search(log)
@@ -68,7 +76,10 @@ def main(argv: list[str] | None = None) -> int:
         compute = {"ticks": v[0], "core_ticks": v[1], "median_us": v[2], "p99_us": v[3],
                    "max_us": v[4], "with_output_median_us": v[5], "with_output_p99_us": v[6],
                    "with_output_max_us": v[7], "late_ticks": v[8]}
-    print(f"sockets ({args.autopilot}, lockstep): {sim_s:.0f} s simulated in "
+    print(f"sockets ({args.autopilot}), the lockstep loop: {lock_sim:.0f} s simulated in "
+          f"{lock_wall:.1f} s wall = {lock_rtf:.1f}× real time ({lock_rtf / inproc_rtf:.2f} of "
+          f"the in-process rate)", flush=True)
+    print(f"sockets ({args.autopilot}), whole run incl. start-up: {sim_s:.0f} s simulated in "
           f"{doc['wall_time_s']:.1f} s wall = {sockets_rtf:.1f}× real time "
           f"({sockets_rtf / inproc_rtf:.2f} of the in-process rate)", flush=True)
     if compute:
@@ -81,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
               "in_process_real_time_factor": inproc_rtf,
               "sockets_simulated_s": sim_s, "sockets_wall_s": doc["wall_time_s"],
               "sockets_real_time_factor": sockets_rtf,
+              "lockstep_simulated_s": lock_sim, "lockstep_wall_s": lock_wall,
+              "lockstep_real_time_factor": lock_rtf,
+              "lockstep_over_in_process": lock_rtf / inproc_rtf,
               "sockets_over_in_process": sockets_rtf / inproc_rtf,
               "companion_tick": compute,
               "sockets_rms_m": doc["variants"][variant]["rms_m"]}
