@@ -423,7 +423,6 @@ class Server:
         rtf = st.sim_s / st.wall_s if st.wall_s > 0 else float("nan")
         refused = {k: v for k, v in self.ap.stats.items() if k.startswith("refused")}
         bad = sum(lk.bad_frames for lk in self.links)
-        unknown = sum(lk.unknown_ids for lk in self.links)
         lrtf = (st.lockstep_sim_s / st.lockstep_wall_s if st.lockstep_wall_s > 0
                 else float("nan"))
         return (f"{st.sim_s:.2f} s simulated in {st.wall_s:.2f} s wall (real-time factor "
