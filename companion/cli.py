@@ -79,7 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="circle", metavar="FILE.toml|NAME",
                    help="mission: the quad's path and altitude, the role triggers, parameters")
     p.add_argument("--params", default=None, metavar="FILE.toml",
-                   help="core parameter overrides (dotted keys, as --param of skyleash-sitl)")
+                   help="core parameter overrides (dotted keys, as --param of skyleash-sitl)"
+                   "; a [gate] table sets the semantic gate's envelope (protocols/gate.py)")
     p.add_argument("--roles", choices=("arbiter", "scenario"), default="arbiter",
                    help="who leads: the role arbiter (hosted here as a Zenoh queryable on "
                    "<namespace>/arbiter; the rover runs the other participant), or the "
@@ -133,6 +134,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from companion.runtime import Runtime, RuntimeConfig
     from companion.supervisor import Supervisor, SupervisorConfig
     from protocols.errors import LocalProtocolError
+    from protocols.gate import Envelope
     from protocols.zenoh_keys import RoverTopics, rover_keys
 
     try:
@@ -140,8 +142,11 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         m = mi.load(args.scenario)
         cp = cc.CoreParams(control_dt_s=1.0 / args.rate)
         cp = mi.apply_core_overrides(cp, m.params)
+        envelope = mi.envelope_overrides(Envelope(), m.params)
         if args.params:
-            cp = mi.apply_core_overrides(cp, mi.load_params_file(args.params))
+            extra = mi.load_params_file(args.params)
+            cp = mi.apply_core_overrides(cp, extra)
+            envelope = mi.envelope_overrides(envelope, extra)
         topics = RoverTopics(namespace=args.namespace, cmd_vel=args.cmd_vel_topic,
                              cmd_vel_type=CMD_VEL_TYPES[args.cmd_vel_type], odom=args.odom_topic)
         keys = rover_keys(args.key_style, topics, domain_id=args.domain_id)
@@ -201,7 +206,8 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                      RuntimeConfig(rate_hz=args.rate, lockstep=args.lockstep,
                                    duration_s=args.duration, takeoff_alt_m=args.takeoff,
                                    origin_enu_m=args.origin,
-                                   mission_start_s=args.mission_start))
+                                   mission_start_s=args.mission_start,
+                                   envelope=envelope))
 
         def on_signal(signum: int, frame: Any) -> None:
             rt.stop_requested, rt.stop_reason = True, signal.Signals(signum).name

@@ -41,6 +41,7 @@ from pymavlink.dialects.v20 import common as mav
 from companion.mavlink_signing import LinkSigning
 from companion.mavlink_state import USED_MESSAGES, TelemetryCache, enu_setpoint_to_ned
 from companion.supervisor import Intent
+from protocols import gate
 from protocols.errors import LocalProtocolError
 from protocols.mavlink import modes, setpoints, urls
 from protocols.mavlink.codec import BadReason, Codec, Frame
@@ -166,6 +167,8 @@ class MavlinkLink:
         self._streams_accepted = 0
         self._intents: dict[int, Intent] = {}
         self._outcomes: list[tuple[Intent, CommandOutcome]] = []
+        self.refusals = gate.GateCounters()
+        """Outgoing messages the gate's whitelist refused (gate.COMPANION_TX/_COMMANDS)."""
         self.tx = self.rx = self.tx_errors = 0
         self._memory: list[bytes] | None = None
         self.boot_s = time.monotonic()
@@ -301,6 +304,12 @@ class MavlinkLink:
     # -- send -------------------------------------------------------------------------------
 
     def _send(self, msg: Any) -> None:
+        refused = gate.check_outgoing(msg)
+        if refused is not None:   # our own bug: never on the wire
+            if self.refusals.refuse(refused, time.monotonic()) is not None:
+                log.error("event=gate_refused output=mavlink kind=%s total=%d reason=%r",
+                          refused.kind.value, self.refusals.total, refused.reason)
+            return
         raw = self.codec.encode(msg)
         if self.signing is not None:
             raw = self.signing.sign(raw)

@@ -20,6 +20,7 @@ from companion.core import roles
 from companion.core.model import F64
 from companion.core.params import ParameterError, replace_dotted
 from companion.core.telemetry import RoverOdometry
+from protocols import gate
 
 BUILTINS = scenario.BUILTINS
 WORLD_ONLY = {"noise", "wind", "motor", "lqr", "physics_dt_s", "world"}
@@ -81,13 +82,23 @@ def apply_core_overrides(cp: cc.CoreParams, overrides: Mapping[str, Any]) -> cc.
     sections (``quad``, ``tether``, ``rover``); world-only sections are skipped."""
     for key, value in overrides.items():
         head = key.split(".", 1)[0]
-        if head in WORLD_ONLY:
+        if head in WORLD_ONLY or head == gate.GATE_SECTION:   # gate: envelope_overrides
             continue
         try:
             cp = replace_dotted(cp, key.split(".", 1)[1] if head == "core" else key, value)
         except ParameterError as e:
             raise MissionError(f"core parameter: {e}") from None
     return cp
+
+
+def envelope_overrides(env: gate.Envelope, overrides: Mapping[str, Any]) -> gate.Envelope:
+    """The semantic gate's envelope with the ``gate.*`` keys of ``overrides`` (a scenario's
+    ``[params]`` or a ``--params`` file's ``[gate]`` table) applied; MissionError names a bad
+    one."""
+    try:
+        return gate.envelope_from_overrides(overrides.items(), env)
+    except ValueError as e:
+        raise MissionError(f"gate parameter: {e}") from None
 
 
 def load_params_file(path: str) -> dict[str, Any]:
@@ -113,4 +124,4 @@ def load_params_file(path: str) -> dict[str, Any]:
 
 
 __all__ = ["BUILTINS", "Mission", "MissionError", "ScenarioRoles", "apply_core_overrides",
-           "load", "load_params_file"]
+           "envelope_overrides", "load", "load_params_file"]

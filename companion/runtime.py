@@ -46,12 +46,13 @@ from companion.mavlink_link import MavlinkLink, control_mode_name, takeoff_steps
 from companion.mavlink_state import (
     LANDED_STATE_IN_AIR,
     LANDED_STATE_ON_GROUND,
+    enu_setpoint_to_ned,
     quad_telemetry,
     thrust_from_imu,
 )
 from companion.mission import Mission
 from companion.rover_link import RoverLink
-from protocols import frames
+from protocols import frames, gate
 from protocols.errors import LocalProtocolError
 from protocols.mavlink.commands import CommandResult
 
@@ -93,6 +94,10 @@ class RuntimeConfig:
     """The autopilot's clock at which mission time 0 is [s] (a SITL run gives both sides the
     same); None: mission time starts, and runs, while the core drives (ACTIVE)."""
     role_gap_s: float = 0.5
+    envelope: gate.Envelope = dataclasses.field(default_factory=gate.Envelope)
+    """The semantic gate's envelope (``[gate]`` in ``--params``): every setpoint and cmd_vel
+    is checked against it before it leaves (:meth:`Runtime._send_quad`,
+    :meth:`Runtime._publish_rover`)."""
     """In ACTIVE, a role that goes from granted to None is a handover gap for this long [s,
     autopilot clock] (the arbiter's lease): the quad holds its last setpoint (zero velocity),
     the rover gets zero, the core pauses, and the next grant continues from that setpoint
@@ -157,6 +162,11 @@ class Runtime:
         self._warned_imu = False
         self._gap_since: float | None = None
         self._gap_sp: np.ndarray | None = None
+        self.sp_refusals = gate.GateCounters()
+        """Setpoints refused by the gate (a hold went out instead), per kind."""
+        self.cmd_refusals = gate.GateCounters()
+        """cmd_vel refused by the gate (zero went out instead), per kind."""
+        self._accepted_sp: np.ndarray | None = None
         self._tagger: Callable[[bool], bytes | None] | None = getattr(
             role_source, "rover_command_tag", None)
 
@@ -308,7 +318,7 @@ class Runtime:
             c = self.mav.cache
             odom = self.rover.odom
             if self._role is None and self._gap_sp is not None:   # handover gap: hold
-                self.mav.send_setpoint(self._gap_sp, now, self.cfg.origin_enu_m)
+                self._send_quad(self._gap_sp, now)
                 self._publish_rover(0.0, 0.0, zero=True)
                 return
             if c.attitude is None or c.local_position is None or odom is None \
@@ -325,7 +335,7 @@ class Runtime:
             out = self.core.step(inp, self.vehicle_time(now))
             t1 = time.perf_counter()
             self._last_out = out
-            self.mav.send_setpoint(out.quad_setpoint[0], now, self.cfg.origin_enu_m)
+            self._send_quad(out.quad_setpoint[0], now)
             if d.rover is sv.RoverOut.CORE and bool(out.rover_cmd_active[0]):
                 self._publish_rover(float(out.rover_cmd[0, 0]), float(out.rover_cmd[0, 1]),
                                     zero=False)
@@ -334,14 +344,70 @@ class Runtime:
             self.stats.core_ticks += 1
             return
         if d.quad is sv.QuadOut.TAKEOFF_TARGET and send_quad and self._takeoff_sp is not None:
-            self.mav.send_setpoint(self._takeoff_sp, now, self.cfg.origin_enu_m)
+            self._send_quad(self._takeoff_sp, now)
         elif d.quad is sv.QuadOut.HOLD_POSITION and send_quad and self._hold_sp is not None:
-            self.mav.send_setpoint(self._hold_sp, now, self.cfg.origin_enu_m)
+            self._send_quad(self._hold_sp, now)
         if d.rover is sv.RoverOut.ZERO:
             self._publish_rover(0.0, 0.0, zero=True)
 
+    def _send_quad(self, sp_enu: np.ndarray, now: float) -> None:
+        """The semantic gate in front of every setpoint (protocols/gate.py): a row ``[x y z vx
+        vy vz yaw]`` ENU is checked as the NED target it becomes (finite, geofence, speed,
+        yaw, and within ``max_tether_m`` of the rover's last odometry, if any). A refused one
+        is not sent: the quad gets a hold instead -- the last accepted setpoint with zero
+        velocity, else its current position -- and the refusal is counted and logged (once
+        per kind per second). The hold itself is not gated (it is where the quad was last
+        allowed to go, or is); none goes out if no finite hold is known."""
+        origin = self.cfg.origin_enu_m
+        sp = np.asarray(sp_enu, dtype=float).reshape(-1)
+        rover_ned = None
+        odom = self.rover.odom
+        if odom is not None:
+            rx, ry = (float(v) for v in np.asarray(odom.odom.pos_m, float).reshape(-1)[:2])
+            rover_ned = (ry - origin[1], rx - origin[0], origin[2])
+        r: gate.Refusal | None
+        if sp.shape != (7,):
+            r = gate.Refusal(gate.Kind.BAD_MASK, f"setpoint row of shape {sp.shape}")
+        else:
+            pos, vel, yaw = enu_setpoint_to_ned(sp, origin)
+            r = gate.check_target(self.cfg.envelope, (pos[0], pos[1], pos[2]),
+                                  (vel[0], vel[1], vel[2]), yaw_rad=yaw,
+                                  rover_ned_m=rover_ned)
+        if r is None:
+            self._accepted_sp = sp.copy()
+            self.mav.send_setpoint(sp, now, origin)
+            return
+        if self._accepted_sp is not None:
+            hold: np.ndarray | None = self._accepted_sp.copy()
+            assert hold is not None
+            hold[3:6] = 0.0
+        else:
+            pose = self._enu_pose()
+            hold = None if pose is None else np.array([*pose[:3], 0.0, 0.0, 0.0, pose[3]])
+        if hold is not None and not np.all(np.isfinite(hold)):
+            hold = None
+        n = self.sp_refusals.refuse(r, now)
+        if n is not None:
+            log.warning("event=gate_refused output=setpoint kind=%s n=%d total=%d reason=%r "
+                        "action=%s", r.kind.value, n, self.sp_refusals.counts[r.kind.value],
+                        r.reason, "none" if hold is None else "hold " + ",".join(
+                            f"{v:.2f}" for v in hold[:3]))
+        if hold is not None:
+            self.mav.send_setpoint(hold, now, origin)
+
     def _publish_rover(self, forward_m_s: float, yaw_rate_rad_s: float, *, zero: bool) -> None:
-        """cmd_vel with the role source's epoch tag; not sent when the source refuses."""
+        """cmd_vel with the role source's epoch tag; not sent when the source refuses. The
+        semantic gate first (protocols/gate.py ``check_twist``): a refused command becomes
+        zero velocity, counted and logged once per kind per second."""
+        r = gate.check_twist(self.cfg.envelope, (forward_m_s, 0.0, 0.0),
+                             (0.0, 0.0, yaw_rate_rad_s))
+        if r is not None:
+            n = self.cmd_refusals.refuse(r, self.clock())
+            if n is not None:
+                log.warning("event=gate_refused output=cmd_vel kind=%s n=%d total=%d "
+                            "reason=%r action=zero", r.kind.value, n,
+                            self.cmd_refusals.counts[r.kind.value], r.reason)
+            forward_m_s, yaw_rate_rad_s, zero = 0.0, 0.0, True
         if self._tagger is None:
             self.rover.publish(forward_m_s, yaw_rate_rad_s)
             return
@@ -361,14 +427,17 @@ class Runtime:
         log.info(
             "event=status state=%s mode=%s armed=%s in_air=%s leader=%s mission_t=%.2f "
             "quad_enu=%s rover_enu=%s rover_cmd=%s ages_s=hb:%s,tel:%s,odom:%s alive=%s "
-            "rx=%d tx=%d core_ticks=%d", self.sup.state.value, obs.mode,
+            "rx=%d tx=%d core_ticks=%d gate=setpoint:%s,cmd_vel:%s,tx:%s,unknown_id_rx:%d",
+            self.sup.state.value, obs.mode,
             bool(hb and hb.armed), obs.in_air, role, self.mission_t_s,
             "-" if pose is None else ",".join(f"{v:.2f}" for v in pose[:3]),
             "-" if odom is None else ",".join(f"{v:.2f}" for v in odom.pos_m[0]),
             "-" if self.rover.last_cmd is None else ",".join(
                 f"{v:.3f}" for v in self.rover.last_cmd),
             _fmt(obs.heartbeat_age_s), _fmt(obs.telemetry_age_s), _fmt(obs.rover_odom_age_s),
-            obs.rover_alive, self.mav.rx, self.mav.tx, self.stats.core_ticks)
+            obs.rover_alive, self.mav.rx, self.mav.tx, self.stats.core_ticks,
+            self.sp_refusals.summary(), self.cmd_refusals.summary(),
+            self.mav.refusals.summary(), self.mav.codec.stats.unknown_frames)
 
     # -- the loop ---------------------------------------------------------------------------
 

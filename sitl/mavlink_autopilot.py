@@ -39,7 +39,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.core import model as m
 from companion.core.model import F64
 from companion.core.telemetry import QuadTelemetry
-from protocols import frames
+from protocols import frames, gate
 from protocols.errors import RemoteProtocolError
 from protocols.mavlink import modes, setpoints
 from sitl.flight_modes import (
@@ -98,13 +98,14 @@ _SIM_PARAMS = {
                              "distance of a setpoint from home [m]"),
     "SIM_ENV_ALT_M": ParamSpec(50.0, False, 1.0, 1000.0, "SITL envelope: max setpoint "
                                "altitude above home [m]"),
-    "SIM_ENV_VEL": ParamSpec(15.0, False, 0.5, 100.0, "SITL envelope: max setpoint speed "
-                             "per axis [m/s]"),
+    "SIM_ENV_VEL": ParamSpec(15.0, False, 0.5, 100.0, "SITL envelope: max horizontal "
+                             "setpoint speed [m/s] (vertical: --param gate.max_up_speed_m_s"
+                             " / gate.max_down_speed_m_s)"),
     "SIM_YAW_CTRL": ParamSpec(1, True, 0, 1, "1 (default): track yaw / yaw-rate setpoints "
                               "(the LQR works in the heading frame); 0: hold the start "
                               "heading"),
     "SIM_ENV_ACC": ParamSpec(30.0, False, 1.0, 200.0, "SITL envelope: max setpoint "
-                             "acceleration per axis [m/s²]"),
+                             "|acceleration| [m/s²]"),
 }
 _SIM_READ_ONLY = ("SIM_TETHER_K", "SIM_TETHER_L0", "SIM_QUAD_MASS", "SIM_WIND_X",
                   "SIM_WIND_Y", "SIM_GUST_STD")
@@ -265,7 +266,8 @@ class MavlinkAutopilot:
                  sim_values: Mapping[str, float] | None = None, unix_epoch_s: float = 0.0,
                  truth_rate_hz: float = 10.0, tick_dt_s: float = 0.02,
                  gravity_m_s2: float = 9.81,
-                 home_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+                 home_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 envelope: gate.Envelope | None = None) -> None:
         if personality not in PARAMS:
             raise ValueError(f"unknown personality {personality!r}")
         self.personality: Personality = personality
@@ -296,6 +298,12 @@ class MavlinkAutopilot:
         if truth_rate_hz > 0:
             self.streams_hz["TRUTH"] = truth_rate_hz
         self._next_due: dict[str, float] = {}
+        self.envelope = envelope if envelope is not None else gate.Envelope()
+        """The semantic gate's envelope for incoming setpoints; its fence radius, ceiling,
+        horizontal speed and acceleration are the SIM_ENV_* parameters (settable)."""
+        self.gate = gate.GateCounters()
+        """Refusals by the semantic gate, per kind (non-whitelisted types, setpoints)."""
+        self._env_cache: tuple[tuple[float, ...], gate.Envelope] | None = None
         self.stats: Counter[str] = Counter()
         """Counters: ``rx:<TYPE>``, ``ack:<command>:<result>``, ``refused:<why>``, ..."""
         self._snap: Snapshot | None = None
@@ -376,9 +384,12 @@ class MavlinkAutopilot:
         with a refusal where the protocol has one."""
         kind = msg.get_type()
         self.stats[f"rx:{kind}"] += 1
-        handler = getattr(self, f"_on_{kind.lower()}", None)
+        refused = gate.check_message_type(kind, gate.SITL_RX)
+        handler = getattr(self, f"_on_{kind.lower()}", None) if refused is None else None
         if handler is None:
             self.stats["unhandled"] += 1
+            if refused is not None and self.gate.refuse(refused, now) is not None:
+                log.info("t=%.2f gate: %s (%s so far)", now, refused, self.gate.summary())
             return []
         try:
             return list(handler(msg, now, src))
@@ -454,14 +465,21 @@ class MavlinkAutopilot:
             self.stats["not_for_us"] += 1
             return []
         vs = self._vs()
+        refused: gate.Refusal | None
         try:
             pt = setpoints.decode_position_target_local_ned(msg, self.personality)
+        except RemoteProtocolError as exc:   # the decoder's own checks: mask, frame, finite
+            refused = gate.Refusal(gate.Kind.NON_FINITE if "non-finite" in exc.reason
+                                   else gate.Kind.SPEED if "beyond" in exc.reason
+                                   else gate.Kind.BAD_MASK, exc.reason)
+        else:
             target = self._to_enu(pt, vs)
-            self._check_envelope(target)
-        except RemoteProtocolError as exc:
+            refused = self._check_envelope(target)
+        if refused is not None:
             if self.personality == "ardupilot" and self.modes.mode == "GUIDED":
                 self.modes.target = None       # ArduCopter stops and holds on bad input
-            return self._refuse(now, "setpoint", f"setpoint refused: {exc.reason}")
+            self.gate.refuse(refused, now)   # logged by _refuse, once per second
+            return self._refuse(now, "setpoint", f"setpoint refused: {refused}")
         how = self.modes.external_setpoint(target, now, vs)
         self.stats[f"setpoint:{how}"] += 1
         return []
@@ -506,27 +524,28 @@ class MavlinkAutopilot:
             yaw_rad=None if yaw is None else float(frames.yaw_ned_to_enu(yaw)),
             yaw_rate_rad_s=None if yaw_rate is None else -yaw_rate)
 
-    def _check_envelope(self, t: ExternalTarget) -> None:
-        key = "SET_POSITION_TARGET_LOCAL_NED"
+    def current_envelope(self) -> gate.Envelope:
+        """:attr:`envelope` with the SIM_ENV_* parameters in force (they may be PARAM_SET)."""
         p = self.params
-        x, y, z = t.pos_m   # world ENU; the envelope is about home
-        hx, hy = float(self.home_enu_m[0]), float(self.home_enu_m[1])
-        if x is not None or y is not None:
-            r = math.hypot((x - hx) if x is not None else 0.0,
-                           (y - hy) if y is not None else 0.0)
-            if r > p["SIM_ENV_R_M"]:
-                raise RemoteProtocolError(f"position {r:.1f} m from home beyond the "
-                                          f"{p['SIM_ENV_R_M']:.0f} m envelope", key=key)
-        if z is not None and not -0.5 <= z <= p["SIM_ENV_ALT_M"]:
-            raise RemoteProtocolError(f"altitude {z:.1f} m outside [-0.5, "
-                                      f"{p['SIM_ENV_ALT_M']:.0f}] m", key=key)
-        for name, vec3, lim in (("velocity", t.vel_m_s, p["SIM_ENV_VEL"]),
-                                ("acceleration", t.acc_m_s2, p["SIM_ENV_ACC"])):
-            for c in vec3:
-                if c is not None and abs(c) > lim:
-                    raise RemoteProtocolError(f"{name} {c:.1f} beyond ±{lim:.0f}", key=key)
-        if t.yaw_rate_rad_s is not None and abs(t.yaw_rate_rad_s) > 2 * math.pi:
-            raise RemoteProtocolError("yaw rate beyond 2π rad/s", key=key)
+        key = (p["SIM_ENV_R_M"], p["SIM_ENV_ALT_M"], p["SIM_ENV_VEL"], p["SIM_ENV_ACC"])
+        if self._env_cache is None or self._env_cache[0] != key:
+            self._env_cache = (key, dataclasses.replace(
+                self.envelope, geofence_radius_m=key[0], max_alt_m=key[1],
+                max_horizontal_speed_m_s=key[2], max_accel_m_s2=key[3]))
+        return self._env_cache[1]
+
+    def _check_envelope(self, t: ExternalTarget) -> gate.Refusal | None:
+        """The semantic gate on a resolved target (world ENU -> NED about home)."""
+        h = self.home_enu_m
+
+        def ned(v: tuple[float | None, ...], origin: bool) -> gate.OptVec3:
+            e, n, u = (None if c is None else c - (float(h[i]) if origin else 0.0)
+                       for i, c in enumerate(v))
+            return (n, e, None if u is None else -u)
+        yr = t.yaw_rate_rad_s
+        return gate.check_target(self.current_envelope(), ned(t.pos_m, True),
+                                 ned(t.vel_m_s, False), ned(t.acc_m_s2, False),
+                                 t.yaw_rad, None if yr is None else -yr)
 
     # -- commands -----------------------------------------------------------------------
 

@@ -38,6 +38,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, BinaryIO
 
+from protocols import gate
 from protocols.mavlink import urls
 from protocols.mavlink.codec import Codec, Frame
 from protocols.mavlink.tlog import TlogWriter
@@ -75,6 +76,10 @@ class _Link:
         self.ep = ep
         self.rx_frames = 0
         self.bad_frames = 0
+        self.unknown_ids = 0
+        """Well-framed frames of message ids the dialect does not define: dropped by the
+        codec, never acted on (the semantic gate's ``unknown_id``; also in bad_frames)."""
+        self._unknown_log = gate.GateCounters()
         self.tx_errors = 0
 
     def sockets(self) -> list[socket.socket]:
@@ -91,9 +96,16 @@ class _Link:
             s.close()
 
     def _decode(self, codec: Codec, data: bytes, datagram: bool) -> list[Frame]:
+        unknown_before = codec.stats.unknown_frames
         events = codec.receive_frames(data)
         if datagram:
             events += codec.reset()
+        unknown = codec.stats.unknown_frames - unknown_before
+        if unknown:
+            self.unknown_ids += unknown
+            if self._unknown_log.refuse(gate.Kind.UNKNOWN_ID, time.monotonic(), unknown):
+                log.info("%s: gate: unknown message ids dropped, %d so far", self.ep,
+                         self.unknown_ids)
         frames = [e for e in events if isinstance(e, Frame)]
         bad = len(events) - len(frames)
         if bad:
@@ -423,6 +435,7 @@ class Server:
         rtf = st.sim_s / st.wall_s if st.wall_s > 0 else float("nan")
         refused = {k: v for k, v in self.ap.stats.items() if k.startswith("refused")}
         bad = sum(lk.bad_frames for lk in self.links)
+        unknown = sum(lk.unknown_ids for lk in self.links)
         lrtf = (st.lockstep_sim_s / st.lockstep_wall_s if st.lockstep_wall_s > 0
                 else float("nan"))
         return (f"{st.sim_s:.2f} s simulated in {st.wall_s:.2f} s wall (real-time factor "
@@ -430,7 +443,8 @@ class Server:
                 f"{st.lockstep_wall_s:.2f} s wall (real-time factor {lrtf:.2f}); {st.ticks} "
                 f"ticks, {st.overruns} overruns, rx {st.rx}, tx {st.tx}, "
                 f"bad frames {bad}, lockstep timeouts {st.lockstep_timeouts}, refusals "
-                f"{sum(refused.values())} {refused}" + self._signing_summary())
+                f"{sum(refused.values())} {refused}, gate {self.ap.gate.summary()}, "
+                f"unknown ids {unknown} (none acted on)" + self._signing_summary())
 
     def _signing_summary(self) -> str:
         if self.signing is None:

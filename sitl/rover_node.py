@@ -69,7 +69,7 @@ from companion.core import roles
 from companion.core.params import RoverParams
 from companion.core.telemetry import RoverOdometry
 from protocols import arbiter as arb
-from protocols import frames, ros2
+from protocols import frames, gate, ros2
 from protocols.errors import RemoteProtocolError
 from protocols.zenoh_keys import (
     KeyStyle,
@@ -148,6 +148,10 @@ class RoverNodeParams:
     ``roles.detection_range_m`` when a scenario is given."""
     reject_log_period_s: float = 1.0
     """At most one log line per reject kind per this much simulated time [s]."""
+    envelope: gate.Envelope = dataclasses.field(default_factory=gate.Envelope)
+    """The semantic gate's envelope: a decoded cmd_vel beyond ``rover_max_linear_m_s`` /
+    ``rover_max_angular_rad_s`` is refused (counted by its gate kind: ``speed``,
+    ``yaw_rate``); non-finite ones the decoder refuses; non-planar components are ignored."""
     mission_start_s: float = 0.0
     """Simulated time at which the scenario's clock starts [s]: its role schedule and leader
     path run on ``now_s − mission_start_s`` and the rover only follows before it (a SITL run
@@ -360,6 +364,10 @@ class RoverCore:
                 t_cmd = now_s
         except RemoteProtocolError as e:
             return self._reject(e.reason.split(":", 1)[0], str(e), now_s)
+        refused = gate.check_twist(self.params.envelope, twist.linear_flu_m_s,
+                                   twist.angular_flu_rad_s, planar=False)
+        if refused is not None:
+            return self._reject(refused.kind.value, f"{key}: {refused.reason}", now_s)
         if self.leader:
             return self._reject(REASON_IGNORED_LEADER, "cmd_vel while leading", now_s,
                                 warn=False)

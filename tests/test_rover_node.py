@@ -131,7 +131,9 @@ def test_turn_rate_is_ccw_positive_in_enu():
 def test_clamps_to_rover_limits():
     host, core = make()
     rp = RoverParams()
-    core.ingest_cmd_vel(twist(10.0, -10.0), None, 0.0)
+    # inside the semantic gate's envelope (2 m/s, 10 rad/s) but beyond the node's limits;
+    # beyond the envelope a command is refused (tests/test_gate.py)
+    core.ingest_cmd_vel(twist(1.9, -3.0), None, 0.0)
     out = core.tick(0.0)
     assert tuple(host.rover_cmd) == (rp.max_speed_m_s, -rp.max_turn_rate_rad_s)
     applied = ros2.decode_twist_stamped(next(o for o in out if o.topic == "cmd_vel_out").payload)

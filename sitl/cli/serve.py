@@ -118,6 +118,13 @@ def run(args: argparse.Namespace) -> int:
         overrides = scenario.parse_overrides(args.param)
         ap_over = {k: float(v) for k, v in overrides.items() if k in PARAMS[args.autopilot]}
         world_over = {k: v for k, v in overrides.items() if k not in ap_over}
+        from protocols import gate
+        args.envelope = gate.envelope_from_overrides(overrides.items())   # gate.FIELD=VALUE
+        for name, sim in (("geofence_radius_m", "SIM_ENV_R_M"), ("max_alt_m", "SIM_ENV_ALT_M"),
+                          ("max_horizontal_speed_m_s", "SIM_ENV_VEL"),
+                          ("max_accel_m_s2", "SIM_ENV_ACC")):
+            if f"gate.{name}" in overrides:   # the autopilot's PARAM_SET-able face of it
+                ap_over[sim] = float(getattr(args.envelope, name))
         wp, _ = apply_overrides(WorldParams(), cc.CoreParams(), world_over)
         n = round(args.tick / wp.physics_dt_s)
         if n < 1 or abs(n * wp.physics_dt_s - args.tick) > 1e-9:
@@ -153,7 +160,8 @@ def run(args: argparse.Namespace) -> int:
                           sim_values=sim_param_values(wp), unix_epoch_s=time.time(),
                           truth_rate_hz=args.truth_rate, tick_dt_s=args.tick,
                           gravity_m_s2=float(np.asarray(wp.quad.gravity_m_s2).reshape(-1)[0]),
-                          home_enu_m=(args.quad_start[0], args.quad_start[1], 0.0))
+                          home_enu_m=(args.quad_start[0], args.quad_start[1], 0.0),
+                          envelope=args.envelope)
     if plan.sensors:
         ap.telemetry_faults = faults.TelemetryFaults(plan.sensors)
     record = open(args.record, "wb") if args.record else None
@@ -174,7 +182,12 @@ def run(args: argparse.Namespace) -> int:
                     print(f"skyleash-sitl serve: {e}", file=sys.stderr)
                     return 2
                 tickers.append(node.tick)
-            return _serve(args, host, ap, endpoints, record, tickers)
+            rc = _serve(args, host, ap, endpoints, record, tickers)
+            if args.rover:
+                logging.getLogger("sitl.rover").info(
+                    "rover: cmd_vel accepted %d, rejected %s", node.accepted,
+                    node.rejected or "none")
+            return rc
     finally:
         if record is not None:
             record.close()
@@ -196,7 +209,7 @@ def _rover_node(args: argparse.Namespace, host: Any, wp: Any) -> Any:
                               else args.rover_clock == "sim") else time.time_ns(),
         position_sigma_m=float(np.max(wp.noise.rover_position_m)),
         heading_sigma_rad=float(np.max(wp.noise.rover_heading_rad)),
-        mission_start_s=args.mission_start,
+        mission_start_s=args.mission_start, envelope=args.envelope,
         **({"range_max_m": sc.roles.detection_range_m} if sc else {}))
     conf = zenoh_config.build_config(zenoh_config.options_from_args(args), [DEFAULT_LISTEN])
     return RoverNode(host, conf, params, rover_params=wp.rover, scenario=sc,
