@@ -75,7 +75,8 @@ def try_open(conf: zenoh.Config) -> tuple[zenoh.Session | None, str, float]:
 
 
 class Router:
-    """``python -m sitl router --zenoh-config FILE`` on ``port``; stopped by its PID."""
+    """``python -m sitl.cli.router --zenoh-config FILE`` (``skyleash-sitl router`` without
+    loading the other subcommands) on ``port``; stopped by its PID."""
 
     def __init__(self, config_path: Path, port: int, log_dir: Path) -> None:
         self.config_path, self.port, self.log_dir = config_path, port, log_dir
@@ -91,7 +92,7 @@ class Router:
         self.started_at = time.monotonic()
         with open(log, "wb") as f:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "sitl", "router", "--zenoh-config", str(self.config_path)],
+                [sys.executable, "-m", "sitl.cli.router", "--zenoh-config", str(self.config_path)],
                 cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
         if wait:
             try:

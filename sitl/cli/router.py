@@ -16,6 +16,7 @@ import argparse
 import logging
 import math
 import signal
+import sys
 import threading
 from typing import Any
 
@@ -70,3 +71,20 @@ def run(args: argparse.Namespace) -> int:
         for s, h in old.items():
             signal.signal(s, h)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sitl.cli.router …``: the same command without loading every other
+    subcommand (``skyleash-sitl`` imports them all to build its parser, which takes seconds
+    on a busy machine; a restarted router should be back at once)."""
+    parser = argparse.ArgumentParser(prog="python -m sitl.cli.router", description=__doc__,
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_parser(sub)
+    args = parser.parse_args(["router", *(argv if argv is not None else sys.argv[1:])])
+    result: int = args.func(args)
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main())
