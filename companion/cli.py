@@ -88,6 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--takeoff", type=_positive, default=None, metavar="ALT",
                    help="arm and take off to ALT m above home when landed; without it the "
                    "companion only joins a quad that is already flying")
+    p.add_argument("--land", action="store_true",
+                   help="at the mission's end land (NAV_LAND; the autopilot disarms on "
+                   "touchdown) and exit on the ground, instead of leaving the quad in its hold "
+                   "mode")
     p.add_argument("--origin", type=_xyz, default=(0.0, 0.0, 0.0), metavar="X,Y[,Z]",
                    help="the autopilot's local origin (home) in the scenario's / rover's ENU "
                    "frame [m]")
@@ -163,7 +167,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     except (ValueError, ParameterError, LocalProtocolError) as e:
         parser.exit(2, f"skyleash-companion: error: {e}\n")
     ap = args.autopilot
-    sup_cfg = SupervisorConfig(takeoff_alt_m=args.takeoff)
+    sup_cfg = SupervisorConfig(takeoff_alt_m=args.takeoff, land_at_end=args.land)
     record = open(args.record, "wb") if args.record else None
     mav = MavlinkLink(url, autopilot=ap, sysid=args.sysid, target_system=args.target_system,
                       rate_hz=args.rate, hold_mode=args.hold_mode, record=record,

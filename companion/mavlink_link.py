@@ -18,6 +18,7 @@ takeoff       NAV_TAKEOFF, param7 = home AMSL +  NAV_TAKEOFF, param7 = ALT above
               ALT (PX4's param7 is AMSL)         (from GUIDED: the sequence sets it first)
 control mode  DO_SET_MODE OFFBOARD (main 6)      DO_SET_MODE GUIDED (4)
 hold mode     DO_SET_MODE AUTO.LOITER            DO_SET_MODE LOITER (5) or BRAKE (17)
+land          NAV_LAND, params NaN (here)        NAV_LAND, params 0 (→ LAND, 9)
 setpoint      SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED, position + yaw (mask 2552), echoing
               the newest ATTITUDE ``time_boot_ms`` (what the SITL's lockstep waits for)
 ============  =================================  ==========================================
@@ -52,6 +53,7 @@ from protocols.mavlink.urls import MavlinkUrl
 log = logging.getLogger("skyleash.companion.mavlink")
 
 CMD_NAV_TAKEOFF, CMD_DO_SET_MODE, CMD_ARM_DISARM, CMD_SET_MESSAGE_INTERVAL = 22, 176, 400, 511
+CMD_NAV_LAND = 21
 MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_ATTITUDE_TARGET = 30, 32, 83
 MSG_HIGHRES_IMU, MSG_EXTENDED_SYS_STATE, MSG_GLOBAL_POSITION_INT = 105, 245, 33
 # MAV_DATA_STREAM ids (ArduPilot's groups)
@@ -97,6 +99,9 @@ def intent_commands(intent: Intent, autopilot: modes.AutopilotName, *, armed: bo
         return [(CMD_DO_SET_MODE, modes.do_set_mode_params(autopilot, name, armed=armed))]
     if intent is Intent.HOLD_MODE:
         return [(CMD_DO_SET_MODE, modes.do_set_mode_params(autopilot, hold_mode, armed=armed))]
+    if intent is Intent.LAND:   # here: PX4 NaN = current position and yaw; ArduPilot 0
+        return [(CMD_NAV_LAND, (unused, unused, unused, nan, nan, nan, unused))
+                if autopilot == "px4" else (CMD_NAV_LAND, (0.0,) * 7)]
     raise LocalProtocolError(f"unknown intent {intent!r}")
 
 

@@ -198,6 +198,10 @@ class Runtime:
                 int(c.landed_state.value) != LANDED_STATE_ON_GROUND and alt > 0.5)
         else:
             in_air = bool(hb and hb.armed) and alt > 0.5
+        if c.landed_state is not None and c.age(c.landed_state, now) < 3.0:
+            on_ground = int(c.landed_state.value) == LANDED_STATE_ON_GROUND
+        else:
+            on_ground = not (hb and hb.armed) and alt < 0.3
         odom = self.rover.odom.odom if self.rover.odom is not None else None
         self._role = self.roles.role(self.mission_t_s, odom)
         role_known = self._role is not None
@@ -221,6 +225,7 @@ class Runtime:
             control_mode=control_mode_name(ap) if ap else "OFFBOARD",
             rover_odom_age_s=self.rover.odom_age(now), rover_alive=self.rover.alive,
             role_known=role_known, shutdown=self.stop_requested,
+            mission_done=self._mission_done, on_ground=on_ground, armed=bool(hb and hb.armed),
             vehicle_time_s=self.vehicle_time(now))
 
     # -- one tick ---------------------------------------------------------------------------
@@ -268,8 +273,12 @@ class Runtime:
         send_quad = new_telemetry or not self.cfg.lockstep
         self._outputs(d, now, send_quad)
         if d.state is sv.State.ACTIVE and self.mission_t_s >= self.mission.duration_s \
-                and not self.stop_requested:
-            self.stop_requested, self.stop_reason = True, "mission complete"
+                and not self.stop_requested and not self._mission_done:
+            self.stop_reason = "mission complete"
+            if self.sup.config.land_at_end:   # the supervisor lands, then stops
+                self._mission_done = True
+            else:
+                self.stop_requested = True
         if (self.cfg.duration_s is not None and self._t0_vehicle is not None
                 and vt - self._t0_vehicle >= self.cfg.duration_s and not self.stop_requested):
             self.stop_requested, self.stop_reason = True, "duration reached"
@@ -474,6 +483,8 @@ class Runtime:
             time.sleep(LOCKSTEP_POLL_S)
 
     _odom_each_tick = True
+    _mission_done = False
+    """The mission reached its end and the supervisor is to land (``--land``)."""
     _pre_mission_t: float | None = None
     """Mission time [s] while it is still negative (``--mission-start`` not reached), else
     None."""

@@ -28,8 +28,15 @@ Theory of operation (the table below is the whole state machine; a pair not in i
   links have been healthy for ``recover_s`` without a break. A hold caused by the autopilot
   leaving the control mode (a pilot or a failsafe took over) does not resume by itself unless
   ``resume_after_mode_loss``: the companion does not fight a pilot.
-- **STOPPED** — SIGINT/SIGTERM or the end of ``--duration``: hold mode once more, rover zero,
-  then the process exits. Terminal.
+- **LANDING** — the mission is done and ``--land`` was given: the autopilot's own landing
+  (NAV_LAND: PX4 AUTO.LAND, ArduCopter LAND; both disarm on touchdown), the rover at zero, no
+  setpoints. Link losses do not interrupt it (the autopilot lands without us); it ends when
+  the quad is on the ground (EXTENDED_SYS_STATE ON_GROUND) and disarmed (PX4 after
+  COM_DISARM_LAND, ArduCopter at touchdown), after ``land_timeout_s``, or on SIGINT/SIGTERM —
+  which leave the landing running.
+- **STOPPED** — SIGINT/SIGTERM, the end of ``--duration`` or of the mission (without
+  ``--land``), or landed: hold mode once more if in the air and not landing, rover zero, then
+  the process exits. Terminal.
 
 Watchdogs (``SupervisorConfig``): quad telemetry (ATTITUDE and LOCAL_POSITION_NED) older than
 0.5 s, or the autopilot's 1 Hz HEARTBEAT older than 5 s; rover odometry older than 1 s or its
@@ -53,6 +60,7 @@ class State(enum.Enum):
     STREAMING = "STREAMING"
     ACTIVE = "ACTIVE"
     HOLD = "HOLD"
+    LANDING = "LANDING"
     STOPPED = "STOPPED"
 
 
@@ -72,6 +80,9 @@ class Event(enum.Enum):
     COMMAND_FAILED = "COMMAND_FAILED"
     TIMEOUT = "TIMEOUT"
     SHUTDOWN = "SHUTDOWN"
+    MISSION_DONE = "MISSION_DONE"
+    """The mission's end with ``land_at_end``."""
+    LANDED = "LANDED"
 
 
 S, E = State, Event
@@ -91,8 +102,11 @@ _MOVES: dict[State, dict[Event, State]] = {
                   E.ROVER_LINK_LOST: S.HOLD, E.NO_ROLE: S.HOLD, E.COMMAND_FAILED: S.HOLD,
                   E.TIMEOUT: S.HOLD, E.SHUTDOWN: S.STOPPED},
     S.ACTIVE: {E.MODE_LOST: S.HOLD, E.QUAD_LINK_LOST: S.HOLD, E.ROVER_LINK_LOST: S.HOLD,
-               E.NO_ROLE: S.HOLD, E.COMMAND_FAILED: S.HOLD, E.SHUTDOWN: S.STOPPED},
+               E.NO_ROLE: S.HOLD, E.COMMAND_FAILED: S.HOLD, E.SHUTDOWN: S.STOPPED,
+               E.MISSION_DONE: S.LANDING},
     S.HOLD: {E.LINKS_OK: S.STREAMING, E.SHUTDOWN: S.STOPPED},
+    S.LANDING: {E.LANDED: S.STOPPED, E.TIMEOUT: S.STOPPED, E.COMMAND_FAILED: S.STOPPED,
+                E.SHUTDOWN: S.STOPPED},
     S.STOPPED: {},
 }
 TRANSITIONS: Mapping[tuple[State, Event], State] = MappingProxyType({
@@ -129,6 +143,7 @@ OUTPUTS: Mapping[State, tuple[QuadOut, RoverOut]] = MappingProxyType({
     S.STREAMING: (QuadOut.HOLD_POSITION, RoverOut.ZERO),
     S.ACTIVE: (QuadOut.CORE, RoverOut.CORE),
     S.HOLD: (QuadOut.HOLD_POSITION, RoverOut.ZERO),
+    S.LANDING: (QuadOut.NOTHING, RoverOut.ZERO),
     S.STOPPED: (QuadOut.NOTHING, RoverOut.ZERO),
 })
 
@@ -142,6 +157,8 @@ class Intent(enum.Enum):
     """PX4 OFFBOARD / ArduPilot GUIDED."""
     HOLD_MODE = "hold_mode"
     """PX4 AUTO.LOITER / ArduPilot LOITER (or BRAKE)."""
+    LAND = "land"
+    """MAV_CMD_NAV_LAND here (PX4 AUTO.LAND, ArduCopter LAND)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,6 +186,11 @@ class SupervisorConfig:
     recover_s: float = 1.0
     """Links healthy this long without a break before HOLD resumes [s]."""
     resume_after_mode_loss: bool = False
+    land_at_end: bool = False
+    """At the mission's end land (LANDING) instead of stopping in the hold mode (``--land``)."""
+    land_timeout_s: float = 90.0
+    """LANDING gives up (STOPPED) after this long [s, autopilot clock]: 6 m at PX4's
+    MPC_LAND_SPEED 0.7 m/s is ~10 s; a landing this late is the autopilot's business."""
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -195,6 +217,11 @@ class Observation:
     rover_alive: bool = False
     role_known: bool = True
     shutdown: bool = False
+    mission_done: bool = False
+    """The mission has reached its end (with ``land_at_end``: land)."""
+    on_ground: bool = False
+    """EXTENDED_SYS_STATE says ON_GROUND (without it: below 0.3 m and disarmed)."""
+    armed: bool = False
     vehicle_time_s: float | None = None
     """The autopilot's clock [s] (ATTITUDE ``time_boot_ms``; simulated in lockstep): the
     protocol timers (streaming before the mode request, mode confirmation, takeoff) run on it,
@@ -282,6 +309,16 @@ class Supervisor:
         st = self.state
         if o.shutdown:
             return E.SHUTDOWN, "shutdown requested"
+        vt = now if o.vehicle_time_s is None else o.vehicle_time_s
+        if st is S.LANDING:   # the autopilot lands by itself: link losses do not matter
+            if self._failed is not None:
+                reason, self._failed = self._failed, None
+                return E.COMMAND_FAILED, reason
+            if o.autopilot_known and o.on_ground and not o.armed:
+                return E.LANDED, f"on the ground at {o.altitude_m:.2f} m, disarmed"
+            if vt - self.entered_vehicle_s > c.land_timeout_s:
+                return E.TIMEOUT, f"not landed in {c.land_timeout_s} s"
+            return E.TICK, ""
         quad_ok, rover_ok = self.quad_ok(o), self.rover_ok(o)
         if quad_ok and rover_ok:
             if self._healthy_since is None:
@@ -296,10 +333,11 @@ class Supervisor:
             return E.MODE_LOST, f"autopilot left {o.control_mode} (now {o.mode})"
         if st in (S.STREAMING, S.ACTIVE) and not o.role_known:
             return E.NO_ROLE, "roles not granted"
+        if st is S.ACTIVE and o.mission_done and c.land_at_end:
+            return E.MISSION_DONE, "mission complete: landing"
         if self._failed is not None and st in (S.TAKEOFF, S.STREAMING, S.ACTIVE):
             reason, self._failed = self._failed, None
             return E.COMMAND_FAILED, reason
-        vt = now if o.vehicle_time_s is None else o.vehicle_time_s
         age = vt - self.entered_vehicle_s
         if st is S.CONNECTING and quad_ok:
             return E.AUTOPILOT_FOUND, "autopilot HEARTBEAT and telemetry"
@@ -329,6 +367,7 @@ class Supervisor:
         return E.TICK, ""
 
     def _enter(self, state: State, event: Event, now: float, o: Observation) -> list[Intent]:
+        landing = self.state is S.LANDING
         self.state, self.entered_s = state, now
         self.entered_vehicle_s = now if o.vehicle_time_s is None else o.vehicle_time_s
         self._awaiting, self._failed, self._mode_requested_s = None, None, None
@@ -343,7 +382,11 @@ class Supervisor:
             # Out of our control mode already (a pilot or a failsafe chose another): leave it.
             if event is not E.MODE_LOST:
                 out.append(Intent.HOLD_MODE)
-        elif state is S.STOPPED and (o.in_air or o.mode == o.control_mode):
+        elif state is S.LANDING:
+            self._awaiting = Intent.LAND
+            out.append(Intent.LAND)
+        elif state is S.STOPPED and not (landing and event is not E.COMMAND_FAILED) \
+                and (o.in_air or o.mode == o.control_mode):
             out.append(Intent.HOLD_MODE)
         return out
 

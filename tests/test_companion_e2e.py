@@ -253,3 +253,49 @@ def test_killing_the_rover_node_holds_the_quad_within_a_second(tmp_path, sig):
           f"{1e3 * (hb[0] - t_kill_wall):.0f} ms")
     assert hold <= 1.0 + TICK_S
     assert hb[0] - t_kill_wall <= 1.0 + TICK_S + 0.03
+
+
+LAND_SCENARIO = SCENARIO.replace("duration_s = 60.0", "duration_s = 8.0")
+LANDED = {"px4": 1, "ardupilot": 1}   # EXTENDED_SYS_STATE MAV_LANDED_STATE_ON_GROUND
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_land_at_the_mission_end_exits_on_the_ground_disarmed(tmp_path, autopilot):
+    """``--land``: after the mission the companion sends NAV_LAND (accepted), stops
+    streaming, waits in LANDING until the autopilot says ON_GROUND, exits 0; the autopilot is
+    disarmed at the end and no hold mode was requested after the land command."""
+    scen = tmp_path / "scen.toml"
+    scen.write_text(LAND_SCENARIO)
+    zport, cport = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
+    tlog = tmp_path / "companion.tlog"
+    if autopilot == "px4":
+        mport = free_port()
+        serve_ep, comp_ep = f"udpout:127.0.0.1:{mport}", f"udpin:127.0.0.1:{mport}"
+    else:
+        mport = free_port(socket.SOCK_STREAM)
+        serve_ep, comp_ep = f"tcpin:127.0.0.1:{mport}", f"tcp:127.0.0.1:{mport}"
+    serve = ["-m", "sitl", "serve", "--lockstep", "--autopilot", autopilot, "--mavlink",
+             serve_ep, "--rover-start", "0,0,0", "--zenoh-listen", f"tcp/127.0.0.1:{zport}"]
+    clog = tmp_path / "companion.log"
+    with process(serve, tmp_path / "serve.log") as sp:
+        time.sleep(1.0)
+        with process(companion_args(comp_ep, zport, cport, scen, tlog, "--lockstep",
+                                    "--land"), clog) as cp:
+            assert cp.wait(120) == 0
+        assert sp.poll() is None, "serve died"
+    log = clog.read_text()
+    assert "to=LANDING cause=MISSION_DONE" in log and "to=STOPPED cause=LANDED" in log, log[-3000:]
+    assert "reason='mission complete'" in log
+    rows = read_tlog(tlog)
+    land_i = next(i for i, (_t, c, m) in enumerate(rows) if c == 191
+                  and m.get_type() == "COMMAND_LONG" and m.command == 21)
+    assert any(c == 1 and m.get_type() == "COMMAND_ACK" and m.command == 21 and m.result == 0
+               for _t, c, m in rows[land_i:])
+    after = [m for _t, c, m in rows[land_i:] if c == 191]
+    assert not any(m.get_type() == "COMMAND_LONG" and m.command == 176 for m in after)
+    theirs = [m for _t, c, m in rows if c == 1]
+    states = [m.landed_state for m in theirs if m.get_type() == "EXTENDED_SYS_STATE"]
+    assert states[-1] == LANDED[autopilot]
+    last_hb = [m for m in theirs if m.get_type() == "HEARTBEAT"][-1]
+    assert not last_hb.base_mode & 128, "still armed"

@@ -46,6 +46,9 @@ for _s in (S.STREAMING, S.ACTIVE):
     EXPECTED_MOVES[(_s, E.NO_ROLE)] = S.HOLD
 for _s in (S.TAKEOFF, S.STREAMING):
     EXPECTED_MOVES[(_s, E.TIMEOUT)] = S.HOLD
+EXPECTED_MOVES[(S.ACTIVE, E.MISSION_DONE)] = S.LANDING
+for _e in (E.LANDED, E.TIMEOUT, E.COMMAND_FAILED):
+    EXPECTED_MOVES[(S.LANDING, _e)] = S.STOPPED
 for _s in S:
     if _s is not S.STOPPED:
         EXPECTED_MOVES[(_s, E.SHUTDOWN)] = S.STOPPED
@@ -200,6 +203,49 @@ def test_protocol_timers_run_on_the_vehicle_clock():
         d = sup.update(wall, healthy(vt, in_air=True, altitude_m=3.0))
     assert vt - entered_vt == pytest.approx(1.2)      # 60 vehicle ticks of 20 ms ...
     assert wall - entered_wall == pytest.approx(0.060)   # ... in 60 ms of wall time
+
+
+def test_land_at_the_mission_end_then_stopped_without_a_hold_mode():
+    """``--land``: the mission's end in ACTIVE issues LAND (not the hold mode); link losses
+    during the landing change nothing (the autopilot lands by itself); on the ground the
+    supervisor stops, and no hold mode is commanded on the way."""
+    f = Flight(takeoff_alt_m=6.2, land_at_end=True)
+    f.to_active()
+    d = f.step(altitude_m=6.0, in_air=True, mode="OFFBOARD", mission_done=True)
+    assert d.state is S.LANDING and d.commands == (sv.Intent.LAND,)
+    assert d.quad is sv.QuadOut.NOTHING and d.rover is sv.RoverOut.ZERO
+    f.sup.command_result(sv.Intent.LAND, True)
+    d = f.step(altitude_m=3.0, in_air=True, mode="AUTO.LAND", mission_done=True,
+               rover_alive=False, telemetry_age_s=2.0)
+    assert d.state is S.LANDING and d.commands == ()
+    d = f.step(altitude_m=0.2, in_air=False, mode="AUTO.LAND", mission_done=True, armed=True)
+    assert d.state is S.LANDING   # MAV_LANDED_STATE_LANDING, below 0.5 m: not yet
+    d = f.step(altitude_m=0.0, in_air=False, on_ground=True, armed=True, mode="AUTO.LAND",
+               mission_done=True)
+    assert d.state is S.LANDING   # on the ground, not yet disarmed (PX4: COM_DISARM_LAND)
+    d = f.step(altitude_m=0.0, in_air=False, on_ground=True, mode="AUTO.LAND",
+               mission_done=True)
+    assert d.state is S.STOPPED and d.commands == () and d.transition.event is E.LANDED
+    # without land_at_end the mission's end is the runtime's shutdown: hold mode, as before
+    g = Flight(takeoff_alt_m=6.2)
+    g.to_active()
+    d = g.step(altitude_m=6.0, in_air=True, mode="OFFBOARD", mission_done=True)
+    assert d.state is S.ACTIVE
+
+
+def test_a_refused_land_stops_in_the_hold_mode_and_sigint_leaves_a_landing_alone():
+    f = Flight(takeoff_alt_m=6.2, land_at_end=True)
+    f.to_active()
+    f.step(altitude_m=6.0, in_air=True, mode="OFFBOARD", mission_done=True)
+    f.sup.command_result(sv.Intent.LAND, False, "DENIED")
+    d = f.step(altitude_m=6.0, in_air=True, mode="OFFBOARD", mission_done=True)
+    assert d.state is S.STOPPED and d.commands == (sv.Intent.HOLD_MODE,)
+    g = Flight(takeoff_alt_m=6.2, land_at_end=True)
+    g.to_active()
+    g.step(altitude_m=6.0, in_air=True, mode="OFFBOARD", mission_done=True)
+    g.sup.command_result(sv.Intent.LAND, True)
+    d = g.step(altitude_m=4.0, in_air=True, mode="AUTO.LAND", shutdown=True)
+    assert d.state is S.STOPPED and d.commands == ()
 
 
 def test_shutdown_commands_hold_mode_when_flying():
