@@ -45,7 +45,7 @@ from companion.supervisor import Intent
 from protocols import gate
 from protocols.errors import LocalProtocolError
 from protocols.mavlink import modes, setpoints, urls
-from protocols.mavlink.codec import BadReason, Codec, Frame
+from protocols.mavlink.codec import BadReason, Codec, Event, Frame
 from protocols.mavlink.commands import CommandOutcome, CommandResult, CommandSender
 from protocols.mavlink.tlog import TlogWriter
 from protocols.mavlink.urls import MavlinkUrl
@@ -231,6 +231,16 @@ class MavlinkLink:
     def receive_bytes(self, data: bytes, now: float) -> int:
         """One datagram received outside :meth:`poll` (the in-memory transport): decoded
         and taken in as :meth:`poll` does; returns the number of messages decoded."""
+        n = self._take(self._datagram_events(data), now)
+        self.rx += n
+        return n
+
+    def _datagram_events(self, data: bytes) -> list[Event]:
+        """One whole datagram: the codec is reset at its end (reliability.md §0.6)."""
+        return self.codec.receive_frames(data) + list(self.codec.reset())
+
+    def _take(self, events: list[Event], now: float) -> int:
+        """Hand decoded frames on, record the undecoded good ones; the count decoded."""
         n = 0
         for fr in self.codec.receive_frames(data) + list(self.codec.reset()):
             if isinstance(fr, Frame):
@@ -263,19 +273,14 @@ class MavlinkLink:
                     data, addr = s.recvfrom(65536)
                     if self.url.kind == "udpin":
                         self._peer = addr
-                    frames = self.codec.receive_frames(data) + list(self.codec.reset())
+                    frames = self._datagram_events(data)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as e:    # ICMP unreachable on UDP, reset on TCP
                 if self.url.kind == "tcp":
                     self._tcp_drop(str(e))
                 break
-            for fr in frames:
-                if isinstance(fr, Frame):
-                    n += 1
-                    self._on_frame(fr, now)
-                elif fr.reason is BadReason.NOT_DECODED and self._tlog is not None:
-                    self._tlog.write(int(time.time() * 1e6), fr.raw)   # recorded, unused
+            n += self._take(frames, now)
         self.rx += n
         return n
 
