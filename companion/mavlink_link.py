@@ -242,11 +242,12 @@ class MavlinkLink:
     def _take(self, events: list[Event], now: float) -> int:
         """Hand decoded frames on, record the undecoded good ones; the count decoded."""
         n = 0
-        for fr in self.codec.receive_frames(data) + list(self.codec.reset()):
+        for fr in events:
             if isinstance(fr, Frame):
                 n += 1
                 self._on_frame(fr, now)
-        self.rx += n
+            elif fr.reason is BadReason.NOT_DECODED and self._tlog is not None:
+                self._tlog.write(int(time.time() * 1e6), fr.raw)   # recorded, unused
         return n
 
     # -- receive ----------------------------------------------------------------------------
