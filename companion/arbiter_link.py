@@ -17,7 +17,10 @@ docs/arbiter.md ("On the wire") is the description; the protocol is
   with ``try_recv()`` once per tick, so no callback of ours runs on Zenoh's threads (a full
   ring drops the oldest query, which the querier sees as a poll without a reply; a FIFO
   would block Zenoh's thread).  Each query gets exactly one reply (none when its payload is
-  not a request) and is finalized at once.
+  not a request) and is finalized at once.  With ``operator_key`` it declares a second
+  queryable, ``<ns>/operator/role``, for the operator's role command
+  (:mod:`protocols.operator`, :meth:`ArbiterHost.operator`; ``skyleash-companion role``),
+  drained in the same poll: every operator query gets one reply, garbage a MALFORMED one.
 - :class:`ArbiterRoles` is the runtime's :class:`~companion.runtime.RoleSource`: the quad
   participant's role (LEAD → QUAD_LEADS, FOLLOW → ROVER_LEADS, HOLD → None), and the
   :class:`~protocols.arbiter.EpochTag` that goes on ``cmd_vel`` only while the rover follows
@@ -32,6 +35,7 @@ scenario leaves the schedule at its initial side, and the rover asks for the lea
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -40,6 +44,7 @@ import zenoh
 from companion.core import roles
 from companion.core.telemetry import RoverOdometry
 from companion.mission import Mission
+from protocols import operator as op
 from protocols.arbiter import (
     Arbiter,
     ArbiterParams,
@@ -67,6 +72,7 @@ class ArbiterHost:
         self.arbiter: Arbiter | None = None
         self.quad = Participant(Side.QUAD, self.params)
         self.queries = 0
+        self.operator_requests = 0
         self._now = float("-inf")
         self._last_role: tuple[Role, int] | None = None
 
@@ -87,6 +93,28 @@ class ArbiterHost:
         self.queries += 1
         self.arbiter.receive_bytes(payload, t)
         return self.arbiter.bytes_to_send(t)
+
+    def operator(self, payload: bytes, now: float | None) -> bytes:
+        """The reply to one operator request (:mod:`protocols.operator`) received by ``now``
+        [s, autopilot clock; None: no clock yet, refused].  Logs ``event=operator``; never
+        raises on the payload."""
+        if now is None:
+            rep = op.answer(payload, None, math.nan,
+                            refuse="the arbiter is not running yet (no autopilot time)")
+        else:
+            t = self._clock(now)
+            rep = op.answer(payload, self.arbiter, t)
+        self.operator_requests += 1
+        arb = self.arbiter
+        level = logging.INFO if rep.status is not op.Status.MALFORMED else logging.WARNING
+        log.log(level, "event=operator command=%s status=%s request_id=%d operator=%s "
+                "desired=%s holder=%s epoch=%d arbiter=%s t_vehicle=%.3f reason=%r",
+                "-" if rep.command is None else rep.command.label, rep.status.name.lower(),
+                rep.request_id, "-" if rep.operator is None else rep.operator.name.lower(),
+                rep.desired.name.lower(), "-" if rep.holder is None else rep.holder.name.lower(),
+                rep.epoch, "-" if arb is None else arb.state.value, rep.authority_time_s,
+                rep.reason)
+        return op.encode_reply(rep)
 
     def service(self, now: float, mission_t_s: float) -> None:
         """Once per tick: schedule → desire, deadlines, and the quad's poll/renew against the
@@ -138,25 +166,35 @@ class ArbiterHost:
 class ArbiterLink:
     """The arbiter's queryable on a Zenoh session (module docstring)."""
 
-    def __init__(self, host: ArbiterHost, key: str, *, capacity: int = 16) -> None:
+    def __init__(self, host: ArbiterHost, key: str, *, capacity: int = 16,
+                 operator_key: str | None = None) -> None:
         self.host = host
         self.key = key
+        self.operator_key = operator_key
+        """The operator's role-command queryable (``<ns>/operator/role``), or None: none."""
         self._cap = capacity
         self._qbl: Any = None
+        self._op_qbl: Any = None
         self.dropped = 0
 
     def open(self, session: zenoh.Session) -> ArbiterLink:
         self._qbl = session.declare_queryable(self.key, zenoh.handlers.RingChannel(self._cap))
         log.info("arbiter queryable on %s", self.key)
+        if self.operator_key is not None:
+            self._op_qbl = session.declare_queryable(self.operator_key,
+                                                     zenoh.handlers.RingChannel(self._cap))
+            log.info("operator queryable on %s", self.operator_key)
         return self
 
     def close(self) -> None:
-        if self._qbl is not None:
-            try:
-                self._qbl.undeclare()
-            except Exception as e:  # teardown goes on when the session is already gone
-                log.debug("ignored during close: %s", e)
-            self._qbl = None
+        for name in ("_qbl", "_op_qbl"):
+            qbl = getattr(self, name)
+            if qbl is not None:
+                try:
+                    qbl.undeclare()
+                except Exception as e:  # teardown goes on when the session is already gone
+                    log.debug("ignored during close: %s", e)
+                setattr(self, name, None)
 
     def poll(self, now: float | None) -> None:
         """Answer every query received so far (``now``: read after they arrived; None: no
@@ -173,6 +211,19 @@ class ArbiterLink:
                     q.reply(self.key, b)
             finally:
                 q.drop()   # finalize: the querier's get completes now
+        if self._op_qbl is None:
+            return
+        # operator requests: each gets one reply, also before the clock starts (refused) and
+        # for garbage (malformed, with the reason), so the operator's client never guesses
+        while (q := self._op_qbl.try_recv()) is not None:
+            try:
+                payload = q.payload
+                reply = self.host.operator(b"" if payload is None else payload.to_bytes(), now)
+                q.reply(self.operator_key, reply)
+            except Exception as e:   # a reply to a vanished querier must not stop the tick
+                log.warning("event=operator_reply_failed error=%r", e)
+            finally:
+                q.drop()
 
 
 class ArbiterRoles:

@@ -52,7 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="skyleash-companion", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         description="The companion computer of the tethered quad-rover pair: MAVLink to the "
-        "autopilot, Zenoh to the rover, the control core in between.")
+        "autopilot, Zenoh to the rover, the control core in between.",
+        epilog="The operator's role command to a running companion: skyleash-companion role "
+        "{quad,rover,hold,clear} --zenoh ENDPOINT [--timeout S] (see its --help).")
     p.add_argument("--mavlink", default=os.environ.get("SKYLEASH_MAVLINK_URL", DEFAULT_MAVLINK),
                    metavar="URL", help="autopilot endpoint udpin:HOST:PORT | udpout:HOST:PORT | "
                    "tcp:HOST:PORT (default from SKYLEASH_MAVLINK_URL)")
@@ -121,6 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["role"]:   # the operator's role command (companion/operator_cli.py)
+        from companion import operator_cli
+        return operator_cli.main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)   # bad flags: argparse prints the reason and exits 2
     logging.basicConfig(level=getattr(logging, args.log_level),
@@ -139,7 +145,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from companion.supervisor import Supervisor, SupervisorConfig
     from protocols.errors import LocalProtocolError
     from protocols.gate import Envelope
-    from protocols.zenoh_keys import RoverTopics, rover_keys
+    from protocols.zenoh_keys import RoverTopics, operator_key, rover_keys
 
     try:
         url = parse_url(args.mavlink)
@@ -193,7 +199,9 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             host = ArbiterHost(m)
             try:
                 assert rover.session is not None
-                arbiter_link = ArbiterLink(host, keys.arbiter).open(rover.session)
+                arbiter_link = ArbiterLink(host, keys.arbiter,
+                                           operator_key=operator_key(args.namespace),
+                                           ).open(rover.session)
             except Exception as e:   # zenoh raises its own ZError
                 print(f"skyleash-companion: cannot declare the arbiter: {e}", file=sys.stderr)
                 rover.close()

@@ -780,6 +780,11 @@ class Arbiter:
         """Arbiter-clock time [s] the holder's lease ends in the arbiter's view."""
         return self._view_expiry
 
+    @property
+    def operator(self) -> Leader | None:
+        """The operator command in effect (:meth:`set_operator`; None: none)."""
+        return self._operator
+
     def desired(self) -> Leader:
         """Who should lead: operator command > the one side asking for the lead > schedule."""
         return self._desired

@@ -25,6 +25,14 @@ it (it hosts the :class:`protocols.arbiter.Arbiter`), and the rover's participan
 with ``get``, the query payload an encoded ``Request``/``Release``, each reply an encoded
 ``Reply`` (docs/arbiter.md, "On the wire").
 
+The operator's key ``<namespace>/operator/role`` (``operator/role`` with no namespace) is the
+arbiter's other way in, also a skyleash convention, the same in both styles: the companion
+declares a second **queryable** on it, and an operator's client (``skyleash-companion role``)
+sends a ``get`` whose payload is an encoded :class:`protocols.operator.OperatorRequest`
+(``lead quad | lead rover | hold | clear``), answered by one ``OperatorReply``
+(docs/arbiter.md, "The operator command").  It is a separate key so that an ACL can let an
+operator, and not the rover, reach it.
+
 Names given here are validated as ROS 2 names (tokens of ``[A-Za-z_][A-Za-z0-9_]*`` joined by
 ``/``); a bad one is our configuration error, a :class:`LocalProtocolError`.
 """
@@ -51,6 +59,7 @@ class KeyStyle(enum.StrEnum):
 
 ALIVE_CHUNK = "alive"
 ARBITER_CHUNK = "arbiter"
+OPERATOR_CHUNK = "operator/role"
 
 _TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
@@ -120,6 +129,12 @@ def alive_key(namespace: str) -> str:
 def arbiter_key(namespace: str) -> str:
     """The role arbiter's queryable key for the pair in ``namespace``: ``<namespace>/arbiter``."""
     return _join(ros_name(namespace, "namespace"), ARBITER_CHUNK)
+
+
+def operator_key(namespace: str) -> str:
+    """The operator's role-command queryable for the pair in ``namespace``:
+    ``<namespace>/operator/role`` (:mod:`protocols.operator`)."""
+    return _join(ros_name(namespace, "namespace"), OPERATOR_CHUNK)
 
 
 @dataclass(frozen=True, kw_only=True)

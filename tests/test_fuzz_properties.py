@@ -36,8 +36,9 @@ from pymavlink.dialects.v20 import common as mav
 from protocols import arbiter, ros2, traces, zenoh_keys
 from protocols.arbiter import Arbiter, ArbiterParams, Participant, Role, Side
 from protocols.errors import LocalProtocolError, RemoteProtocolError
-from protocols.mavlink import modes
+from protocols.mavlink import modes, urls
 from protocols.mavlink.codec import BadFrame, BadReason, Codec, Frame
+from protocols.mavlink.commands import CommandSender
 from protocols.mavlink.tlog import TlogReader, TlogWriter, mavproxy_link
 from sitl import traces as sitl_traces
 
@@ -203,7 +204,7 @@ def damaged_heads(draw: st.DrawFn) -> bytes:
     with no start marker after its first byte (so nothing in it can pose as a frame).  A
     known id: an unknown one has no CRC, and one that happens to end exactly at the end of
     the datagram is accepted as framed (the documented rule)."""
-    plen = draw(st.integers(40, 253))
+    plen = draw(st.integers(40, 252))  # 0xFD, 0xFE would be start markers
     seq, sysid, compid = draw(st.lists(st.integers(0, 252), min_size=3, max_size=3))
     msgid = draw(st.sampled_from([i for i in pt.HANDLED_IDS if i < 0xFD]))
     head = bytes([0xFD, plen, 0, 0, seq, sysid, compid, msgid, 0, 0])
@@ -590,3 +591,52 @@ class TestArbiterOverBytesSlow(ArbiterOverBytes.TestCase):  # type: ignore[misc,
 
 for _m in SLOW_MARKS:
     TestArbiterOverBytesSlow = _m(TestArbiterOverBytesSlow)
+
+
+# ============================================================================================
+# MAVLink command sender and endpoint URLs
+
+_ops = st.lists(st.one_of(
+    st.tuples(st.just("submit"), st.sampled_from([400, 176, 22, 511]), st.floats(width=32)),
+    st.tuples(st.just("ack"), st.sampled_from([400, 176, 22, 511, 0]), st.integers(0, 255),
+              st.sampled_from([0, 255, 7]), st.sampled_from([0, 190, 3])),
+    st.tuples(st.just("wait"), st.sampled_from([0.0, 0.1, 0.5, 2.0]))), max_size=30)
+
+
+@properties(_ops)
+def test_command_sender_ends_every_command_exactly_once_whatever_comes_back(ops: list[Any]
+                                                                             ) -> None:
+    s = CommandSender(own_system=255, own_component=190)
+    enc, t, handles = Codec(255, 190), 0.0, []
+    for op in ops:
+        if op[0] == "submit":
+            handles.append(s.submit(op[1], [op[2]] * 7, t))
+        elif op[0] == "ack":
+            _, command, result, ts, tc = op
+            s.receive(mav.MAVLink_command_ack_message(command, result, 0, 0, ts, tc), t)
+        else:
+            t += op[1]
+        for m in s.messages_to_send(t):
+            enc.encode(m)  # every (re)send is a valid frame
+    for _ in range(100):
+        if not s.pending():
+            break
+        t += 1.0
+        for m in s.messages_to_send(t):
+            enc.encode(m)
+    outcomes = []
+    while (o := s.next_outcome()) is not None:
+        outcomes.append(o.handle)
+    assert sorted(outcomes) == handles and not s.pending()
+
+
+@properties(st.text(max_size=40), st.sampled_from([("udpin", "udpout", "tcp"),
+                                                    ("udpin", "udpout", "tcpin")]))
+def test_endpoint_urls_parse_back_or_say_what_is_wrong(text: str, kinds: tuple[str, ...]
+                                                       ) -> None:
+    try:
+        url = urls.parse_url(text, kinds)
+    except ValueError:
+        return
+    assert url.kind in kinds and 0 < url.port < 65536
+    assert urls.parse_url(str(url), kinds) == url

@@ -56,8 +56,11 @@ from pathlib import Path
 from types import ModuleType
 
 _ROOT = Path(__file__).resolve().parents[2]
-# The packages whose Python code libFuzzer gets coverage feedback from.
-INSTRUMENTED = ["protocols", "companion", "sitl", "tools.fuzz.protocol_targets"]
+# The modules whose Python code libFuzzer gets coverage feedback from: the wire code and the
+# handlers, not the numerics behind them (instrumenting all of companion/ and sitl/ halved the
+# rate for no new edges in the code under test).
+INSTRUMENTED = ["protocols", "sitl.mavlink_autopilot", "sitl.flight_modes",
+                "companion.mavlink_state", "tools.fuzz.protocol_targets"]
 
 
 def _targets(instrument: bool = False) -> ModuleType:

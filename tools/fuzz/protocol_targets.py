@@ -206,6 +206,21 @@ def _encode_all(enc: Codec, msgs: list[Any], who: str) -> None:
             raise Finding(f"{who} produced a message it cannot send: {exc}") from exc
 
 
+def _check_cache(cache: TelemetryCache) -> None:
+    """What the companion's cache promises: values it keeps are finite (thrust in [0, 1])."""
+    vals: list[float] = []
+    if cache.attitude is not None:
+        vals += [*cache.attitude.rpy_ned_frd_rad, *cache.attitude.rates_frd_rad_s]
+    if cache.local_position is not None:
+        vals += [*cache.local_position.pos_ned_m, *cache.local_position.vel_ned_m_s]
+    if cache.imu_zacc is not None:
+        vals.append(cache.imu_zacc.value)
+    if not all(math.isfinite(v) for v in vals):
+        raise Finding(f"telemetry cache holds a non-finite value: {vals}")
+    if cache.thrust is not None and not 0.0 <= cache.thrust.value <= 1.0:
+        raise Finding(f"telemetry cache holds thrust {cache.thrust.value}")
+
+
 def feed_handlers(frames: list[Frame]) -> None:
     """Every decoded message into the handlers of the SITL autopilot and the companion."""
     aps = [MavlinkAutopilot(p, tick_dt_s=0.02, truth_rate_hz=0) for p in ("px4", "ardupilot")]
@@ -224,6 +239,7 @@ def feed_handlers(frames: list[Frame]) -> None:
             _encode_all(enc, ap.receive(msg, t, (hdr.sysid, hdr.compid)),
                         f"{ap.personality} autopilot")
         cache.receive(msg, hdr.sysid, hdr.compid, t)
+        _check_cache(cache)
         sender.receive(msg, t)
         kind = msg.get_type()
         if kind in ("SET_POSITION_TARGET_LOCAL_NED", "POSITION_TARGET_LOCAL_NED"):
@@ -252,7 +268,10 @@ def feed_handlers(frames: list[Frame]) -> None:
             t += 0.02
             for ap in aps:
                 ap.observe(t, _tel())
-                _, out = ap.tick(t)
+                res, out = ap.tick(t)
+                if not np.isfinite(res.setpoint).all():
+                    raise Finding(f"{ap.personality} autopilot flies a non-finite setpoint "
+                                  f"{res.setpoint}")
                 _encode_all(enc, out, f"{ap.personality} autopilot tick")
     cache.telemetry_age(t)
     cache.thrust_age(t)
