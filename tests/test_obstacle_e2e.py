@@ -16,7 +16,7 @@ the companion's arbiter grants it.  Asserted:
   *predicted* switches, from noisy odometry) < 0.05 m, and, from the companion's tlog, the
   largest step between consecutive quad setpoints within ±1 s of each logged start of the
   rover's lead (the quad becomes the follower) < 0.05 m.  At the hand-backs the quad, now
-  leader again, returns to its mission path in one step (0.34–0.68 m in 2 runs; 0.32 / 0.65 m
+  leader again, returns to its mission path in one step (0.34–0.68 m in 3 runs; 0.32 / 0.65 m
   in-process): the core's leader re-entry, outside the follower criterion and invisible to
   ``handover_jump_m`` over sockets; it is measured and bounded, not passed.
 """
@@ -38,10 +38,10 @@ from protocols.mavlink.tlog import TlogReader
 pytestmark = pytest.mark.e2e
 MISSION_START = 12.0
 TICK_S = 0.02
-HANDOVER_MAX_S = 0.4
+HANDOVER_MAX_S = 0.5
 """Obstacle seen → rover leads: the rover's immediate poll, the quad revoked at its next poll
 (≤ R = 0.1 s), its release, the rover's next poll (≤ R): ≈ 0.15 s measured in the arbiter's
-e2e test; 0.4 s leaves room for a loaded machine's late ticks (lockstep keeps them in order)."""
+e2e test; 0.5 s leaves room for a loaded machine's late ticks (lockstep keeps them in order)."""
 EDGE_TOL_S = 0.06
 """How early a role change may come against the predicted edge: the smoothed odometry's
 residual noise (2 cm / √11 at 0.5 m/s radial speed ≈ 12 ms) and one 20 ms tick between the

@@ -35,6 +35,10 @@ ROOT = Path(__file__).resolve().parents[1]
 TICK_S = 0.02
 MISSION_START = 8.0
 DURATION = 34.0
+HANDOVER_MAX_S = 0.5
+"""Command applied → new leader, simulated time: R plus three deliveries, 80–240 ms seen; the
+rover's replies cross Zenoh in wall time while the lockstep world runs on, so a loaded
+machine lengthens it in simulated time (never two leaders is what must hold)."""
 SCENARIO = f"""
 name = "e2e-operator-circle"
 duration_s = {DURATION}
@@ -146,11 +150,11 @@ def test_operator_hands_the_lead_to_the_rover_and_back(tmp_path):
     t_rover_lead = next(t for r, t in rv if r == "lead")
     t_rover_end = next(t for r, t in rv if t > t_rover_lead and r != "lead")
     t_quad_back = next(t for r, t in quad if r == "lead" and t > t_cmd_clear)
-    assert t_cmd_rover < t_rover_lead <= t_cmd_rover + 0.3, (t_cmd_rover, rv)
-    assert any(r == "follow" and t_rover_lead - 0.3 <= t <= t_rover_lead + 0.3
+    assert t_cmd_rover < t_rover_lead <= t_cmd_rover + HANDOVER_MAX_S, (t_cmd_rover, rv)
+    assert any(r == "follow" and abs(t - t_rover_lead) <= HANDOVER_MAX_S
                for r, t in quad), quad
-    assert t_cmd_clear < t_rover_end <= t_cmd_clear + 0.3, (t_cmd_clear, rv)
-    assert t_rover_end <= t_quad_back <= t_cmd_clear + 0.4, (t_cmd_clear, quad)
+    assert t_cmd_clear < t_rover_end <= t_cmd_clear + HANDOVER_MAX_S, (t_cmd_clear, rv)
+    assert t_rover_end <= t_quad_back <= t_cmd_clear + HANDOVER_MAX_S + 0.1, (t_cmd_clear, quad)
     assert any(r == "follow" and t > t_quad_back for r, t in rv), rv
     # never two leaders (the quad's decision at a tick lasts one tick on the SITL)
     end = MISSION_START + DURATION + 5.0
