@@ -98,6 +98,9 @@ class RunPlan:
     delay and loss on the links then act as on a vehicle."""
     serve_extra: tuple[str, ...] = ()
     """More serve flags (e.g. ``--fault …``)."""
+    companion_lockstep: bool | None = None
+    """The companion's ``--lockstep`` pacing (a core step per new ATTITUDE); None: as the
+    SITL's clock (on in lockstep, off in real time)."""
 
 
 def _write_params(path: Path, overrides: Mapping[str, Any]) -> None:
@@ -146,7 +149,8 @@ def _commands(plan: RunPlan, sc: scenario.Scenario,
                  "--zenoh-listen", f"tcp/127.0.0.1:{cport}", "--scenario", plan.scenario_path,
                  "--params", str(params), "--takeoff", repr(sc.quad_altitude_m),
                  "--origin", f"{q0[0]!r},{q0[1]!r}",
-                 *(() if plan.realtime else ("--lockstep",)),
+                 *(("--lockstep",) if (not plan.realtime if plan.companion_lockstep is None
+                                       else plan.companion_lockstep) else ()),
                  "--mission-start", repr(plan.mission_start_s),
                  "--record", str(plan.out / "companion.tlog")]
     return serve, companion, mport if plan.autopilot == "px4" else 0
@@ -269,7 +273,8 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
                    timeout_s: float = 900.0, figures: bool = True,
                    progress: TextIO | None = sys.stderr, realtime: bool = False,
                    chaos: tuple[Any, Any, int] | None = None,
-                   serve_extra: Sequence[str] = ()) -> dict[str, Any]:
+                   serve_extra: Sequence[str] = (),
+                   companion_lockstep: bool | None = None) -> dict[str, Any]:
     """Run the scenario over sockets; write the outputs (module docstring); return the
     metrics document.
 
@@ -277,7 +282,7 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
     ``chaos`` = (fwd, back, seed): a :class:`sitl.chaos.ChaosProxy` in this process between
     serve's MAVLink and the companion's (PX4 only), ``fwd`` the telemetry direction, ``back``
     the companion's; its counts go into the document as ``chaos``. ``serve_extra``: more
-    serve flags (``--fault …``)."""
+    serve flags (``--fault …``); ``companion_lockstep``: see :class:`RunPlan`."""
     if autopilot not in ("px4", "ardupilot"):
         raise ValueError(f"autopilot must be px4 or ardupilot, got {autopilot!r}")
     sc = scenario.load(name_or_path)
@@ -298,7 +303,8 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
     plan = RunPlan(scenario_path=scen_path, autopilot=autopilot, seed=sc.seed, variant=variant,
                    mission_start_s=mission_start_s, out=out, world_overrides=w_over,
                    core_overrides={k: v for k, v in c_over.items() if k not in sc.params},
-                   realtime=realtime, serve_extra=tuple(serve_extra))
+                   realtime=realtime, serve_extra=tuple(serve_extra),
+                   companion_lockstep=companion_lockstep)
     proxy = None
     with contextlib.ExitStack() as stack:
         if chaos is not None:
@@ -310,18 +316,22 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
             stack.callback(proxy.stop)
         else:
             serve_cmd, comp_cmd, _ = _commands(plan, sc)
+        # in real time the SITL's clock runs from its start: give it its first ticks (the
+        # world kernel's first call loads its compiled code, ≈ 1 s) before the companion
+        # connects, or that gap is a telemetry loss in the middle of the takeoff
         wall0 = _run_processes(serve_cmd, comp_cmd, out, timeout_s, mission_start_s,
-                               progress)
+                               progress, settle_s=2.5 if realtime else 0.5)
     return _finish(out, sc, overrides, variant, autopilot, mission_start_s, wall0, figures,
                    None if proxy is None else proxy.summary())
 
 
 def _run_processes(serve_cmd: list[str], comp_cmd: list[str], out: Path, timeout_s: float,
-                   mission_start_s: float, progress: TextIO | None) -> float:
+                   mission_start_s: float, progress: TextIO | None,
+                   settle_s: float = 0.5) -> float:
     wall0 = last_line = time.monotonic()
     clog, slog = out / "companion.log", out / "serve.log"
     with _process(serve_cmd, slog) as sp:
-        time.sleep(0.5)
+        time.sleep(settle_s)
         with _process(comp_cmd, clog) as cp:
             while cp.poll() is None:
                 if sp.poll() is not None:
