@@ -189,6 +189,29 @@ def _split_overrides(overrides: Mapping[str, Any]) -> tuple[dict[str, Any], dict
     return w, c
 
 
+_QUAD_ROLE = re.compile(r"event=role side=quad role=(lead|follow|hold) epoch=\d+ "
+                        r"t_vehicle=([\d.]+)")
+
+
+def _logged_roles(log_path: Path, ts: F64) -> np.ndarray | None:
+    """Who led at each time ``ts`` [s, vehicle clock], from the companion's own role lines
+    (the arbiter's grants as the quad side applied them; a hold keeps the previous leader),
+    or None if the log has none. Rebuilding the switches from the scenario's trigger on the
+    recorded odometry put them 0.04–0.16 s early and made them flicker at an obstacle's
+    range edge (10–14 "switches" for 4 on the obstacle course)."""
+    if not log_path.exists():
+        return None
+    ev = [(float(m.group(2)), roles.QUAD_LEADS if m.group(1) == "lead" else roles.ROVER_LEADS)
+          for m in _QUAD_ROLE.finditer(log_path.read_text(errors="replace"))
+          if m.group(1) != "hold"]
+    if not ev:
+        return None
+    times = np.array([e[0] for e in ev])
+    vals = np.array([e[1] for e in ev], dtype=np.int64)
+    idx = np.searchsorted(times, ts, side="right") - 1
+    return np.where(idx >= 0, vals[np.clip(idx, 0, None)], roles.QUAD_LEADS).astype(np.int64)
+
+
 def read_run(out: Path, sc: scenario.Scenario, mission_start_s: float, variant: str,
              origin_m: F64) -> loop.LoopResult:
     """The recordings of a run on the mission-time grid, as a :class:`loop.LoopResult`."""
@@ -247,12 +270,14 @@ def read_run(out: Path, sc: scenario.Scenario, mission_start_s: float, variant: 
     setpoint = on_grid(sp_t, sp)
     setpoint[:, :3] += origin_m
     force_true = on_grid(truth_t, truth_f) if len(truth_t) > 1 else np.full((len(t), 3), np.nan)
-    role_src = mi.ScenarioRoles(mi.Mission(sc))
-    from companion.core.telemetry import RoverOdometry
-    role = np.array([role_src.role(tk, RoverOdometry(pos_m=rover_pos[i:i + 1],
-                                                     yaw_rad=np.zeros(1), speed_m_s=np.zeros(1)))
-                     for i, tk in enumerate(t)], dtype=np.int64)
-    role = np.where(role < 0, roles.QUAD_LEADS, role)
+    role = _logged_roles(out / "companion.log", ts)
+    if role is None:   # no arbiter (--roles scenario): the trigger on the recorded path
+        role_src = mi.ScenarioRoles(mi.Mission(sc))
+        from companion.core.telemetry import RoverOdometry
+        role = np.array([role_src.role(tk, RoverOdometry(
+            pos_m=rover_pos[i:i + 1], yaw_rad=np.zeros(1), speed_m_s=np.zeros(1)))
+            for i, tk in enumerate(t)], dtype=np.int64)
+        role = np.where(role < 0, roles.QUAD_LEADS, role)
     n = len(t)
     sp7 = np.zeros((n, 7))
     sp7[:, :6] = setpoint

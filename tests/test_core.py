@@ -344,3 +344,27 @@ def test_hold_follower_before_the_mission_then_a_continuous_start():
     assert np.linalg.norm(out.follower_ref_m - held[-1].rover.pos_m) < 1e-2   # one tick of motion
     yaw0 = float(r.rover_yaw_rad.reshape(-1)[0])
     assert abs(yaw0) < 0.05, yaw0
+
+
+def test_a_quad_that_leads_again_rejoins_its_path_without_a_step():
+    """Quad leads → rover leads → quad leads again (obstacle-course style): at the hand-back
+    the quad's setpoint continues from the last one sent and reaches its path after
+    ``leader_rejoin_s``; with 0 (the paper) it steps onto the path at once."""
+    base = dataclasses.replace(scenario.load("circle"), duration_s=40.0)
+    rover_path = dataclasses.replace(base.rover_path, center_m=(0.0, 0.5))   # off the quad's
+    sc = dataclasses.replace(base, rover_path=rover_path, roles=dataclasses.replace(
+        base.roles, switch_times_s=(10.0, 20.0)))
+    steps = {}
+    for rejoin in (2.0, 0.0):
+        r = loop.run(sc, WorldParams(), cc.CoreParams(leader_rejoin_s=rejoin))
+        sp = r.quad_setpoint.reshape(len(r.quad_setpoint), -1)[:, :2]
+        k = round(20.0 / 0.02)
+        steps[rejoin] = float(np.linalg.norm(sp[k] - sp[k - 1]))
+        path = r.quad_path_m.reshape(len(r.quad_path_m), -1)[:, :2]
+        assert np.linalg.norm(sp[k + 150] - path[k + 150]) < 1e-9   # on the path after 3 s
+        if rejoin:
+            gap = float(np.linalg.norm(sp[k - 1] - path[k - 1]))
+            assert gap > 0.1, gap                # the follower was off the path ...
+    print(f"\nhand-back setpoint step: rejoin 2 s {1e3 * steps[2.0]:.1f} mm, paper "
+          f"{1e3 * steps[0.0]:.0f} mm")
+    assert steps[2.0] < 0.02 and steps[0.0] > 0.1  # ... and rejoins without the step

@@ -82,6 +82,13 @@ class CoreParams:
     rover's reference is the admittance velocity, R_m,gr = [R_Ẋ R_Ẏ], eq. 47)."""
     rover_allow_reverse: bool = True
     """The rover follower may back up rather than turn round (companion.core.rover)."""
+    leader_rejoin_s: float = 2.0
+    """With ``handover="bumpless"``: a quad that becomes the leader again rejoins its mission
+    path over this long [s] — its setpoint starts at the last one sent and the offset to the
+    path fades with a smoothstep (zero slope at both ends), instead of stepping there at once
+    (0.3–0.7 m on the obstacle course, which the LQR answers with a lurch). 2 s keeps the
+    extra speed at 1.5·offset/T ≈ 0.5 m/s for the largest offset seen (0.68 m). 0: step at
+    once (the paper; also ``handover="paper"``)."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -91,6 +98,7 @@ class CoreParams:
             raise ParameterError("CoreParams.handover must be 'bumpless' or 'paper'")
         _check("CoreParams.control_dt_s", self.control_dt_s, positive=True)
         _check("CoreParams.rover_position_gain_1_s", self.rover_position_gain_1_s, nonneg=True)
+        _check("CoreParams.leader_rejoin_s", self.leader_rejoin_s, nonneg=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,6 +156,10 @@ class CoreState:
     quad_sp: F64
     """The last quad setpoint sent ``(b, 7)``: a bumpless handover continues from it."""
     t_s: float
+    rejoin_offset: F64 | None = None
+    """A re-leading quad's setpoint minus its path ``(b, 2)`` [m] at the switch (None: none)."""
+    rejoin_t0_s: F64 | None = None
+    """When each element's rejoin started ``(b,)`` [s]."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,6 +178,16 @@ def design(params: CoreParams) -> CoreDesign:
     return CoreDesign(params=params, eso=eso.design(params.quad, params.eso, dt),
                       adm=admittance.design(params.admittance, dt),
                       m28=method28.design(params.method28, dt))
+
+
+def _fade(age_s: F64, duration_s: float) -> tuple[F64, F64]:
+    """The rejoin weight: 1 → 0 over ``duration_s`` by a smoothstep, and its time derivative
+    [1/s], for ages ``(b,)`` [s] (before 0 or after the end: 1 / 0 with zero slope)."""
+    u = np.clip(age_s / duration_s, 0.0, 1.0)
+    w = 1.0 - u * u * (3.0 - 2.0 * u)
+    w_dot = np.where((age_s > 0.0) & (age_s < duration_s), -6.0 * u * (1.0 - u) / duration_s,
+                     0.0)
+    return w, w_dot
 
 
 def _follower_kinematics(inp: CoreInputs, role: Roles) -> tuple[F64, F64]:
@@ -251,6 +273,22 @@ def step(state: CoreState, inp: CoreInputs, now_s: float,
                              method28.reset(state.quad_sp[:, 0:2], state.quad_sp[:, 3:5]),
                              m28_state)
     leader_sp = inp.quad_mission.copy()
+    rejoin_offset, rejoin_t0 = state.rejoin_offset, state.rejoin_t0_s
+    if (any_switch and p.handover == "bumpless" and p.leader_rejoin_s > 0.0
+            and p.variant != "method_28" and not inp.hold_follower
+            and bool(became_leader.any())):
+        start = state.quad_sp[:, 0:2] - inp.quad_mission[:, 0:2]
+        zero = np.zeros_like(start)
+        rejoin_offset = np.where(became_leader[:, None], start,
+                                 zero if rejoin_offset is None else rejoin_offset)
+        rejoin_t0 = np.where(became_leader, now_s,
+                             np.full(start.shape[0], -np.inf) if rejoin_t0 is None else rejoin_t0)
+    if rejoin_offset is not None and rejoin_t0 is not None:
+        w, w_dot = _fade(now_s - rejoin_t0, p.leader_rejoin_s)
+        leader_sp[:, 0:2] += w[:, None] * rejoin_offset
+        leader_sp[:, 3:5] += w_dot[:, None] * rejoin_offset
+        if not bool((w > 0.0).any()):
+            rejoin_offset = rejoin_t0 = None   # every rejoin is over
     if p.variant == "method_28":
         m28_state = method28.step(m28_state, f_quad[:, :2], inp.quad_mission[:, :2], d.m28)
         leader_sp[:, 0:2] = m28_state[:, :, 0]
@@ -268,7 +306,8 @@ def step(state: CoreState, inp: CoreInputs, now_s: float,
     rover_active = quad_leads
     rover_cmd = np.where(rover_active[:, None] & (not inp.hold_follower), twist, 0.0)
     new_state = CoreState(eso_x=eso_x, eso_u=eso_u, adm=adm_state, est=est, m28=m28_state,
-                          role=role.copy(), quad_sp=quad_sp, t_s=now_s)
+                          role=role.copy(), quad_sp=quad_sp, t_s=now_s,
+                          rejoin_offset=rejoin_offset, rejoin_t0_s=rejoin_t0)
     out = CoreOutputs(quad_setpoint=quad_sp, rover_cmd=rover_cmd, rover_cmd_active=rover_active,
                       force_on_quad_n=f_quad, leader_pos_m=leader_pos, leader_vel_m_s=leader_vel,
                       follower_ref_m=ref_pos, role=role.copy())
