@@ -12,13 +12,12 @@ the companion's arbiter grants it.  Asserted:
   each starting and ending within the arbiter's handover latency after the predicted edge;
 - never two leaders: the quad's LEAD intervals (companion log) and the rover's are disjoint;
 - the mission completes (``run_end_to_end`` raises otherwise);
-- the follower's reference does not jump: ``handover_jump_m`` of metrics.json (taken at the
-  *predicted* switches, from noisy odometry) < 0.05 m, and, from the companion's tlog, the
-  largest step between consecutive quad setpoints within ±1 s of each logged start of the
-  rover's lead (the quad becomes the follower) < 0.05 m.  At the hand-backs the quad, now
-  leader again, returns to its mission path in one step (0.34–0.68 m in 3 runs; 0.32 / 0.65 m
-  in-process): the core's leader re-entry, outside the follower criterion and invisible to
-  ``handover_jump_m`` over sockets; it is measured and bounded, not passed.
+- the quad's reference does not jump at any switch: ``handover_jump_m`` of metrics.json
+  (at the switches the companion logged) < 0.05 m, one per logged switch, and, from the
+  companion's tlog, the largest step between consecutive quad setpoints within ±1 s of each
+  start of the rover's lead (the quad becomes the follower: bumpless admittance) and of each
+  hand-back (the quad leads again: it rejoins its path over ``leader_rejoin_s``; it stepped
+  0.34–0.68 m there before) < 0.05 m.
 """
 
 from __future__ import annotations
@@ -141,7 +140,9 @@ def test_the_rover_leads_round_each_obstacle_and_hands_back(tmp_path):
     # prediction at the window edges (it shifts an edge by < 1 ms at 0.5 m/s)
     odo = rover_odometry(out / "rover.mcap")
     kernel = np.ones(11) / 11
-    xy = np.stack([np.convolve(odo[:, j], kernel, mode="same") for j in (1, 2)], axis=1)
+    # (edge-padded, so the recording's ends are not pulled toward the origin by zero padding)
+    xy = np.stack([np.convolve(np.pad(odo[:, j], 5, mode="edge"), kernel, mode="valid")
+                   for j in (1, 2)], axis=1)
     seen = scn.obstacle_detected(xy, sc)
     mission = (odo[:, 0] >= MISSION_START) & (odo[:, 0] <= MISSION_START + sc.duration_s)
     edges = np.flatnonzero(np.diff(seen.astype(int)) != 0) + 1
@@ -173,10 +174,9 @@ def test_the_rover_leads_round_each_obstacle_and_hands_back(tmp_path):
             assert a1 <= b0 or b1 <= a0, f"two leaders: quad {a0}-{a1}, rover {b0}-{b1}"
     # bumpless: metrics at the predicted switches, and the tlog at the logged ones
     m = doc["variants"]["with_velocity_estimation"]
-    # metrics.json reconstructs the roles from the scenario trigger on the *noisy* recorded
-    # odometry (sitl.run.read_run), so its switches flicker at the window edges (10 seen for
-    # the 4 real ones); every one of them is still a path step, not a jump
-    assert m["role_switches"] >= 4 and len(m["handover_jump_m"]) == m["role_switches"]
+    # metrics.json takes the roles from the companion's role lines (sitl.run.read_run): the
+    # 4 real switches
+    assert m["role_switches"] == 4 and len(m["handover_jump_m"]) == m["role_switches"]
     assert max(m["handover_jump_m"]) < 0.05, m["handover_jump_m"]
     sps = [e.item.msg for e in TlogReader().read_all((out / "companion.tlog").read_bytes())
            if getattr(e.item, "msg", None) is not None
@@ -190,13 +190,10 @@ def test_the_rover_leads_round_each_obstacle_and_hands_back(tmp_path):
     # last setpoint (bumpless), so the steps are the path's own per-tick motion
     follow_step, n = largest_step([r0 for r0, _ in rl])
     assert n > 100 and follow_step < 0.05, follow_step
-    # the quad becomes the leader again (the hand-back): it returns to its mission path from
-    # where it followed; the core does that in one step by design, in-process too (0.32 and
-    # 0.65 m on this course), a jump the issue's follower criterion does not cover and the
-    # metrics miss over sockets (their switch instants come ~0.1 s before the arbiter's
-    # handover).  Bounded here so that a change shows; not a pass of "< 0.05 m"
+    # the quad becomes the leader again (the hand-back): it rejoins its mission path from its
+    # last setpoint over leader_rejoin_s (it stepped there at once before: 0.34–0.68 m)
     back_steps = [largest_step([r1])[0] for _, r1 in rl]
-    assert max(back_steps) < 1.0, back_steps
+    assert max(back_steps) < 0.05, back_steps
     on_disk = json.loads((out / "metrics.json").read_text())
     assert on_disk["variants"]["with_velocity_estimation"]["handover_jump_m"] == \
         m["handover_jump_m"]
@@ -205,5 +202,5 @@ def test_the_rover_leads_round_each_obstacle_and_hands_back(tmp_path):
           f"{[round(1e3 * v) for v in lags]} ms; handover_jump_m "
           f"{[round(v, 4) for v in m['handover_jump_m']]}; largest setpoint step near the "
           f"quad's follow start {1e3 * follow_step:.1f} mm, at the hand-backs "
-          f"{[round(v, 3) for v in back_steps]} m (leader re-entry); RMS {m['rms_m']:.3f} m; "
+          f"{[round(v, 3) for v in back_steps]} m (leader rejoin); RMS {m['rms_m']:.3f} m; "
           f"wall {doc['wall_time_s']:.1f} s")
