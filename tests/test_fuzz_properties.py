@@ -33,10 +33,10 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule
 from pymavlink.dialects.v20 import common as mav
 
-from protocols import arbiter, ros2, traces, zenoh_keys
+from protocols import arbiter, gate, ros2, traces, zenoh_keys
 from protocols.arbiter import Arbiter, ArbiterParams, Participant, Role, Side
 from protocols.errors import LocalProtocolError, RemoteProtocolError
-from protocols.mavlink import modes, urls
+from protocols.mavlink import modes, setpoints, urls
 from protocols.mavlink.codec import BadFrame, BadReason, Codec, Frame
 from protocols.mavlink.commands import CommandSender
 from protocols.mavlink.tlog import TlogReader, TlogWriter, mavproxy_link
@@ -640,3 +640,30 @@ def test_endpoint_urls_parse_back_or_say_what_is_wrong(text: str, kinds: tuple[s
         return
     assert url.kind in kinds and 0 < url.port < 65536
     assert urls.parse_url(str(url), kinds) == url
+
+
+# ============================================================================================
+# The semantic gate against the autopilots' own reading of a setpoint
+
+_sp_values = st.one_of(st.floats(-200, 200, width=32),
+                       st.sampled_from([math.nan, math.inf, -math.inf, 0.0, -60.0]))
+
+
+@properties(st.integers(0, 0xFFFF), st.sampled_from([*sorted(gate.LOCAL_FRAMES), 8, 9]),
+            st.lists(_sp_values, min_size=11, max_size=11))
+def test_what_the_gate_passes_no_autopilot_flies_outside_the_envelope(
+        mask: int, frame: int, values: list[float]) -> None:
+    """protocols/gate.py checks fields "per axis (PX4's reading, the superset of ArduCopter's
+    per-group reading)": whatever it passes, each autopilot's decoder (the fields it would
+    fly) must pass the same envelope check."""
+    env = gate.Envelope()
+    msg = mav.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame, mask, *values)
+    if gate.check_setpoint_msg(env, msg, rover_ned_m=(0.0, 0.0)) is not None:
+        return
+    for who in ("px4", "ardupilot"):
+        try:
+            sp = setpoints.decode_position_target_local_ned(msg, who)  # type: ignore[arg-type]
+        except RemoteProtocolError:
+            continue
+        assert gate.check_target(env, sp.pos_ned_m, sp.vel_ned_m_s, sp.acc_ned_m_s2, sp.yaw_rad,
+                                 sp.yaw_rate_rad_s, rover_ned_m=(0.0, 0.0)) is None, (who, sp)

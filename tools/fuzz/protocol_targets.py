@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from companion.core.telemetry import QuadTelemetry
 from companion.mavlink_state import TelemetryCache
-from protocols import arbiter, ros2, traces, zenoh_keys
+from protocols import arbiter, gate, ros2, traces, zenoh_keys
 from protocols.errors import LocalProtocolError, RemoteProtocolError
 from protocols.mavlink import modes, setpoints
 from protocols.mavlink.codec import Codec, Frame
@@ -144,6 +144,7 @@ def templates() -> list[bytes]:
     return _TEMPLATES
 
 
+_ENVELOPE = gate.Envelope()
 _SYSIDS = (1, 255, 0)
 _COMPIDS = (1, 190, 0)
 
@@ -243,6 +244,7 @@ def feed_handlers(frames: list[Frame]) -> None:
         sender.receive(msg, t)
         kind = msg.get_type()
         if kind in ("SET_POSITION_TARGET_LOCAL_NED", "POSITION_TARGET_LOCAL_NED"):
+            gate_ok = gate.check_setpoint_msg(_ENVELOPE, msg, rover_ned_m=(0.0, 0.0)) is None
             for who in ("px4", "ardupilot"):
                 try:
                     pt = setpoints.decode_position_target_local_ned(msg, who)
@@ -253,6 +255,13 @@ def feed_handlers(frames: list[Frame]) -> None:
                 used += [x for x in (pt.yaw_rad, pt.yaw_rate_rad_s) if x is not None]
                 if not all(math.isfinite(x) for x in used):
                     raise Finding(f"non-finite setpoint field accepted: {pt}")
+                # The gate's promise: nothing either autopilot would fly escapes its check.
+                if gate_ok and gate.check_target(
+                        _ENVELOPE, pt.pos_ned_m, pt.vel_ned_m_s, pt.acc_ned_m_s2, pt.yaw_rad,
+                        pt.yaw_rate_rad_s, rover_ned_m=(0.0, 0.0)) is not None:
+                    raise Finding(f"gate passed a setpoint that {who} flies outside the "
+                                  f"envelope: {pt}")
+        gate.check_message_type(kind, gate.SITL_RX)
         if kind in ("COMMAND_LONG", "COMMAND_INT") and msg.command == 176:
             ps = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
                   msg.param7] if kind == "COMMAND_LONG" else [
@@ -393,6 +402,8 @@ def fuzz_ros2(r: _Reader) -> None:
             raise Finding(f"Range decoded with a forbidden non-finite value: {value}")
     elif not all(math.isfinite(x) for x in floats):
         raise Finding(f"{typename} decoded with a non-finite value: {value}")
+    if typename == ros2.TWIST:
+        gate.check_twist(_ENVELOPE, value.linear_flu_m_s, value.angular_flu_rad_s)
     try:
         again = dec(enc(value))
     except (LocalProtocolError, RemoteProtocolError) as exc:
