@@ -17,6 +17,8 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
 from companion.core.telemetry import QuadTelemetry
+from companion.mavlink_link import MavlinkLink
+from companion.mavlink_link import parse_url as _parse_link_url
 from companion.mavlink_state import TelemetryCache
 from protocols import arbiter, gate, ros2, traces, zenoh_keys
 from protocols.errors import LocalProtocolError, RemoteProtocolError
@@ -145,6 +147,7 @@ def templates() -> list[bytes]:
 
 
 _ENVELOPE = gate.Envelope()
+_LINK_URL = _parse_link_url("udpin:127.0.0.1:14540")
 _SYSIDS = (1, 255, 0)
 _COMPIDS = (1, 190, 0)
 
@@ -307,6 +310,24 @@ def fuzz_mavlink(r: _Reader) -> None:
         if not isinstance(again, Frame) or again.msg.get_type() != f.msg.get_type():
             raise Finding("codec: decode_frame disagrees with the stream decoder")
     feed_handlers(frames)
+    feed_companion_link(data, cuts)
+
+
+def feed_companion_link(data: bytes, cuts: list[int]) -> None:
+    """The companion's own MAVLink adapter on its in-memory transport: each piece between
+    boundaries is one datagram (decoded, reset, cached, ACKs matched), then its periodic
+    output (HEARTBEAT, stream requests, command resends), which must encode."""
+    link = MavlinkLink(_LINK_URL, autopilot="auto")
+    sent = link.open_memory()
+    t = 100.0
+    for piece in _pieces(data, cuts):
+        link.receive_bytes(piece, t)
+        _check_cache(link.cache)
+        link.service(t)
+        t += 0.02
+    link.service(t + 5.0)
+    if not all(isinstance(b, bytes) for b in sent):
+        raise Finding("companion link sent something that is not bytes")
 
 
 def fuzz_tlog(r: _Reader) -> None:
