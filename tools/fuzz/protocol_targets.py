@@ -19,10 +19,12 @@ from pymavlink.dialects.v20 import common as mav
 from companion.core.telemetry import QuadTelemetry
 from companion.mavlink_link import MavlinkLink
 from companion.mavlink_link import parse_url as _parse_link_url
+from companion.mavlink_signing import LinkSigning
 from companion.mavlink_state import TelemetryCache
 from protocols import arbiter, gate, ros2, traces, zenoh_keys
 from protocols.errors import LocalProtocolError, RemoteProtocolError
 from protocols.mavlink import modes, setpoints
+from protocols.mavlink import signing as sg
 from protocols.mavlink.codec import Codec, Frame
 from protocols.mavlink.commands import CommandSender
 from protocols.mavlink.tlog import TlogReader
@@ -146,6 +148,9 @@ def templates() -> list[bytes]:
     return _TEMPLATES
 
 
+KEY = bytes(range(32))
+"""The signing key of the fuzzed links (crafted frames may carry a valid signature with it)."""
+NOW_TS = sg.timestamp_from_unix(1.8e9)
 _ENVELOPE = gate.Envelope()
 _LINK_URL = _parse_link_url("udpin:127.0.0.1:14540")
 _SYSIDS = (1, 255, 0)
@@ -179,9 +184,18 @@ def build_stream(r: _Reader, *, tlog: bool) -> tuple[bytes, list[int]]:
             sysid = _SYSIDS[(flags >> 2) & 3] if (flags >> 2) & 3 < 3 else r.u8()
             compid = _COMPIDS[(flags >> 4) & 3] if (flags >> 4) & 3 < 3 else r.u8()
             v1 = bool(flags & 1) and msgid < 256
-            out += _frame(msgid, payload, v1=v1, signed=bool(flags & 2), seq=r.u8(),
-                          sysid=sysid, compid=compid,
-                          signature=r.take(13) if flags & 0x80 else b"")
+            seq = r.u8()
+            if flags & 0x82 == 0x82 and not v1:  # signed with the link key: a valid signature
+                raw = _frame(msgid, payload, v1=False, signed=False, seq=seq, sysid=sysid,
+                             compid=compid)
+                trailer = r.take(7).ljust(7, b"\x00")  # link_id, 48-bit timestamp
+                out += sg.sign_frame(KEY, raw, link_id=trailer[0],
+                                     timestamp=int.from_bytes(trailer[1:], "little"),
+                                     crc_extra=mav.mavlink_map[msgid].crc_extra)
+            else:
+                out += _frame(msgid, payload, v1=v1, signed=bool(flags & 2), seq=seq,
+                              sysid=sysid, compid=compid,
+                              signature=r.take(13) if flags & 0x80 else b"")
     return bytes(out), cuts
 
 
@@ -225,6 +239,25 @@ def _check_cache(cache: TelemetryCache) -> None:
         raise Finding(f"telemetry cache holds thrust {cache.thrust.value}")
 
 
+def _check_signing(state: sg.SigningState, f: Frame) -> None:
+    """The verify-first signing check: never raises, accepts only a valid signature with a
+    timestamp above the stream's last, and a replay of what it accepted is refused."""
+    before = dict(state.streams)
+    v = state.check(f, NOW_TS)
+    if v is not sg.Verdict.ACCEPTED:
+        if state.streams != before:
+            raise Finding(f"signing: a refused frame ({v.value}) moved a stream timestamp")
+        return
+    link_id, ts, sig = sg.trailer(f.raw)
+    if sg.signature(KEY, f.raw[:-6]) != sig:
+        raise Finding("signing: accepted a frame whose signature is wrong")
+    last = before.get((f.header.sysid, f.header.compid, link_id))
+    if last is not None and ts <= last:
+        raise Finding("signing: accepted a timestamp that does not advance its stream")
+    if state.check(f, NOW_TS) is not sg.Verdict.REPLAY:
+        raise Finding("signing: a replay of an accepted frame was not refused")
+
+
 def feed_handlers(frames: list[Frame]) -> None:
     """Every decoded message into the handlers of the SITL autopilot and the companion."""
     aps = [MavlinkAutopilot(p, tick_dt_s=0.02, truth_rate_hz=0) for p in ("px4", "ardupilot")]
@@ -236,8 +269,10 @@ def feed_handlers(frames: list[Frame]) -> None:
     sender.submit(400, [1, 0, 0, 0, 0, 0, 0], 0.0)
     sender.messages_to_send(0.0)
     enc = Codec(1, 1)
+    signing = sg.SigningState(sg.SigningParams(KEY))
     for k, f in enumerate(frames):
         msg, hdr = f.msg, f.header
+        _check_signing(signing, f)
         t += 0.005
         for ap in aps:
             _encode_all(enc, ap.receive(msg, t, (hdr.sysid, hdr.compid)),
@@ -317,7 +352,9 @@ def feed_companion_link(data: bytes, cuts: list[int]) -> None:
     """The companion's own MAVLink adapter on its in-memory transport: each piece between
     boundaries is one datagram (decoded, reset, cached, ACKs matched), then its periodic
     output (HEARTBEAT, stream requests, command resends), which must encode."""
-    link = MavlinkLink(_LINK_URL, autopilot="auto")
+    signing = LinkSigning(sg.SigningParams(KEY), None, clock=lambda: 1.8e9,
+                          monotonic=lambda: 0.0) if len(cuts) % 2 else None
+    link = MavlinkLink(_LINK_URL, autopilot="auto", signing=signing)
     sent = link.open_memory()
     t = 100.0
     for piece in _pieces(data, cuts):
@@ -537,8 +574,14 @@ def seed_inputs() -> list[bytes]:
     n_t = len(templates())
     seeds = [bytes([0, *[0x40 | (i % 64) for i in range(n_t)]])]
     seeds.append(bytes([1, *[b for i in range(n_t) for b in (0x40 | i, *bytes(8))]]))
-    for k in range(len(HANDLED_IDS)):
-        seeds.append(bytes([0, 0x80 | k, 0x00, 255]) + bytes(range(64)) + bytes([7, 0xC0]))
+    ts = NOW_TS.to_bytes(6, "little")
+    for k, msgid in enumerate(HANDLED_IDS):
+        size = mav.mavlink_map[msgid].unpacker.size
+        body = bytes([size]) + bytes(range(1, size + 1))
+        seeds.append(bytes([0, 0x80 | k, 0x00]) + body + bytes([7, 0xC0]))
+        # signed with the link key (a valid signature), then the same frame again: a replay
+        signed = bytes([0x80 | k, 0x82]) + body + bytes([7, 0]) + ts
+        seeds.append(bytes([0]) + signed + signed)
     for t in range(4):
         seeds.append(bytes([2, t, 0, 0, 0, 0]))
         seeds.append(bytes([2, t, 2, 1, 40, 0, 0]))
