@@ -60,8 +60,8 @@ _ROOT = Path(__file__).resolve().parents[2]
 # handlers, not the numerics behind them (instrumenting all of companion/ and sitl/ halved the
 # rate for no new edges in the code under test).
 INSTRUMENTED = ["protocols", "sitl.mavlink_autopilot", "sitl.flight_modes",
-                "companion.mavlink_state", "companion.mavlink_link",
-                "tools.fuzz.protocol_targets"]
+                "companion.mavlink_state", "companion.mavlink_link", "companion.mavlink_signing",
+                "sitl.rover_node", "tools.fuzz.protocol_targets"]
 
 
 def _targets(instrument: bool = False) -> ModuleType:

@@ -29,6 +29,7 @@ from protocols.mavlink.codec import Codec, Frame
 from protocols.mavlink.commands import CommandSender
 from protocols.mavlink.tlog import TlogReader
 from sitl.mavlink_autopilot import MavlinkAutopilot
+from sitl.rover_node import RoverCore, RoverNodeParams
 
 TARGETS = ("mavlink", "tlog", "ros2", "arbiter", "zenoh")
 
@@ -447,6 +448,8 @@ def fuzz_ros2(r: _Reader) -> None:
     typename, dec, enc, raws = targets[r.u8() % len(targets)]
     mode = r.u8()
     data = r.take(len(r.data)) if mode & 1 else _mutate(r, raws[(mode >> 1) % len(raws)])
+    if typename in (ros2.TWIST, ros2.TWIST_STAMPED):
+        feed_rover(typename, mode, data)
     try:
         value = dec(data, key="fuzz")
     except RemoteProtocolError as exc:
@@ -468,6 +471,34 @@ def fuzz_ros2(r: _Reader) -> None:
         raise Finding(f"{typename}: accepted from a peer but cannot be re-sent: {exc}") from exc
     if again != value:
         raise Finding(f"{typename}: decode(encode(x)) != x for x = {value}")
+
+
+_ATTACHMENT = zenoh_keys.encode_rmw_attachment(
+    zenoh_keys.RmwAttachment(sequence_number=1, source_timestamp_ns=2, gid=bytes(16)))
+
+
+class _NoHost:
+    """The rover node's host is not touched by ``ingest_cmd_vel``."""
+
+    rover_cmd = np.zeros(2)
+
+
+def feed_rover(typename: str, mode: int, data: bytes) -> None:
+    """The SITL rover node's cmd_vel path (bridge or rmw_zenoh keys, with or without the
+    attachment): never raises, and what it takes passes the gate."""
+    style = zenoh_keys.KeyStyle.RMW_ZENOH if mode & 0x40 else zenoh_keys.KeyStyle.BRIDGE
+    params = RoverNodeParams(style=style,
+                             topics=zenoh_keys.RoverTopics(cmd_vel_type=typename))
+    core = RoverCore(_NoHost(), params)  # type: ignore[arg-type]
+    attachment = _ATTACHMENT if mode & 0x80 else None
+    why = core.ingest_cmd_vel(data, attachment, 12.0)
+    if why is None:
+        dec = ros2.decode_twist if typename == ros2.TWIST else ros2.decode_twist_stamped
+        v = dec(data)
+        tw = v if isinstance(v, ros2.TwistCmd) else v.twist
+        if gate.check_twist(params.envelope, tw.linear_flu_m_s, tw.angular_flu_rad_s,
+                            planar=False) is not None:
+            raise Finding(f"rover node took a cmd_vel the gate refuses: {tw}")
 
 
 def _floats_of(value: Any) -> list[float]:
