@@ -341,12 +341,13 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
             stack.callback(proxy.stop)
         else:
             serve_cmd, comp_cmd, _ = _commands(plan, sc)
-        # the SITL's clock runs from its start (in lockstep too, until the first answer):
-        # give it its first ticks (the world kernel's first call loads its compiled code,
-        # ≈ 1 s) before the companion connects, or that gap is a telemetry loss (a hold) in
-        # the middle of the takeoff
+        # in real time the SITL's clock runs from its start: give it its first ticks (the
+        # world kernel's first call loads its compiled code, ≈ 1 s) before the companion
+        # connects, or that gap is a telemetry loss (a hold) in the middle of the takeoff.
+        # Lockstep keeps 0.5 s: the in-process twin's pre-roll assumes control at ≈ 6.2 s
+        # of simulated time, and the SITL freewheels until the first answer
         wall0 = _run_processes(serve_cmd, comp_cmd, out, timeout_s, mission_start_s,
-                               progress, settle_s=2.5)
+                               progress, settle_s=2.5 if realtime else 0.5)
     return _finish(out, sc, overrides, variant, autopilot, mission_start_s, wall0, figures,
                    None if proxy is None else proxy.summary())
 

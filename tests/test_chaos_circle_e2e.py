@@ -56,9 +56,14 @@ def short_circle(path: Path) -> Path:
 
 
 def holds_and_failsafes(out: Path) -> tuple[list[str], list[str]]:
+    """The companion's HOLDs from its first ACTIVE on (a hold during the takeoff, e.g. from
+    the SITL's 1 s first tick on a loaded machine, is no failsafe of the mission) and the
+    SITL's failsafes."""
     clog = (out / "companion.log").read_text(errors="replace")
     slog = (out / "serve.log").read_text(errors="replace")
-    return (re.findall(r"to=HOLD cause=\w+ reason='[^']*'", clog),
+    first = clog.find("to=ACTIVE")
+    assert first >= 0, "never ACTIVE"
+    return (re.findall(r"to=HOLD cause=\w+ reason='[^']*'", clog[first:]),
             re.findall(r"Failsafe activated[^\n]*", slog))
 
 

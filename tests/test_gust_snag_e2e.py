@@ -8,7 +8,8 @@ against the same circle without them.
   leads and the quad follows (a ≈ 30 N pull on the follower's force estimate).
 
 Both runs fly with body drag (``quad.aero_drag_n_s2_m2`` 0.05: wind acts only through drag).
-Pass: both complete; no failsafe (no companion HOLD, no SITL failsafe); 6 s after each fault
+Pass: both complete; no failsafe (no companion HOLD from its first ACTIVE on, no SITL
+failsafe); 6 s after each fault
 the leader–follower error is back under 0.5 m (the gust drives it to ≈ 2 m; the clean run's
 peak is ≈ 0.3 m, at the start and the handover) and the tension under twice the pretension.
 The error does not come back to the clean run's exactly: the follower's admittance has
