@@ -41,8 +41,8 @@ LINK = ChaosConfig(loss=0.2, delay_s=0.001, jitter_s=0.199)
 GOAL = 1.20
 """The issue's bound on RMS(lossy) / RMS(clean)."""
 GUARD = 3.0
-"""The regression guard: measured 1.91 and 2.58 for this 30 s circle (1.44 for 40 s) on this
-machine, a real-time run's spread; see docs/reliability.md §5."""
+"""The regression guard: measured 1.91, 2.58 and 1.48 for this 30 s circle (1.44 for 40 s) on
+this machine, a real-time run's spread; see docs/reliability.md §5."""
 
 
 def short_circle(path: Path) -> Path:

@@ -354,7 +354,9 @@ def test_sensor_faults_noticed_where_visible_never_a_nan_command(tmp_path):
     assert 0.5 <= age <= 0.5 + TICK_S + NET_S
     off = [h for h in holds if a["position_off"] <= h[0] <= a["position_off"] + 1.0]
     assert off and off[0][1] == "QUAD_LINK_LOST", holds
-    assert 0.5 - TICK_S <= off[0][0] - a["position_off"] <= 0.5 + 2 * TICK_S + NET_S, off
+    # + up to a tick for the last position before the fault, one for the watchdog's tick and
+    # one for the newest ATTITUDE's stamp (t_vehicle) at that tick
+    assert 0.5 - TICK_S <= off[0][0] - a["position_off"] <= 0.5 + 3 * TICK_S + NET_S, off
     _save("sensor_faults", {"faults_at": a, "holds": holds})
     # the thrust: ATTITUDE_TARGET NaN is rejected and the ESO takes HIGHRES_IMU's instead
     assert "thrust from HIGHRES_IMU" in log
