@@ -181,3 +181,37 @@ def test_slack_drops_the_tension_within_a_tick_and_a_snag_pulls_hard():
           f" at 15 s: z {p_end[2]:.3f} m, tension {-f_end[2]:.2f} N")
     assert abs(p_end[2] - 6.2) < 0.05 and f_end[2] == pytest.approx(base, rel=0.2)
 
+
+
+def test_in_process_lost_telemetry_samples_cost_the_core_nothing():
+    """The oracle behind docs/reliability.md §5's headline: 20 % of the quad's telemetry
+    samples lost at a fixed-rate companion (each message group — ATTITUDE, LOCAL_POSITION_NED,
+    ATTITUDE_TARGET — independently: the core gets that group's previous sample again), in the
+    in-process loop on the built-in circle. Measured: RMS 0.127 m with and without (< 2 mm
+    apart; 40 % alike). So the loss's cost over sockets is not the ESO stepping on repeated
+    samples."""
+    from companion import scenario
+    from sitl import experiments, loop
+
+    print(f"seed {SEED}")
+    sc = scenario.load("circle")
+    wp, cp = experiments.configure(sc, {}, "with_velocity_estimation")
+    groups = (("att_rad", "rates_rad_s"), ("pos_m", "vel_m_s"), ("thrust_norm",))
+
+    def rms(p: float) -> float:
+        rng = np.random.default_rng(SEED)
+        held: dict[int, list[np.ndarray]] = {}
+
+        def on_tick(_t, inp):
+            for g, fields in enumerate(groups):
+                if g in held and rng.random() < p:
+                    for f, v in zip(fields, held[g], strict=True):
+                        getattr(inp.quad, f)[...] = v
+                else:
+                    held[g] = [getattr(inp.quad, f).copy() for f in fields]
+        r = loop.run(sc, wp, cp, on_tick=on_tick, pre_roll_s=12.6)
+        return float(experiments.variant_metrics(r, sc)["rms_m"])
+
+    clean, lossy = rms(0.0), rms(0.2)
+    print(f"in-process RMS: clean {clean:.4f} m, 20 % of samples lost {lossy:.4f} m")
+    assert abs(lossy - clean) < 0.005
