@@ -93,8 +93,8 @@ def link_freeze(freeze: dict[str, Any] | None, comp: dict[str, dict[str, Any]],
         ax.axvline(freeze["active"] - t0, color="tab:green", lw=1, label="ACTIVE again")
         ax.set_xlim(-1.5, freeze["active"] - t0 + 1.5)
         ax.set_ylabel("rover speed cmd [m/s]")
-        ax.set_title("SITL (MAVLink side) frozen 2 s: the companion zeroes the rover (the rover "
-                     "runs in its own world here: its commands saturate)", fontsize=10)
+        ax.set_title("SITL (MAVLink side) frozen 2 s: the companion zeroes the rover\n(the rover "
+                     "runs in its own world in this test: its commands saturate)", fontsize=10)
         ax.legend(fontsize=7, loc="lower left", ncol=2)
     for (sig, d), ax in zip(comp.items(), axes_l, strict=True):
         t0 = d["last_cmd"]
