@@ -34,6 +34,7 @@ scenario leaves the schedule at its initial side, and the rover asks for the lea
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Callable
@@ -62,6 +63,11 @@ ROLE_OF: dict[Role, int | None] = {Role.LEAD: roles.QUAD_LEADS, Role.FOLLOW: rol
 """The quad participant's role as the runtime's role code (None: not granted, hold)."""
 
 
+QUAD_POLL_PERIOD_S = 0.02
+"""The in-process quad participant's poll period [s]: the control period (its polls cost no
+message on a network). The lease logic does not depend on it (``ArbiterParams``)."""
+
+
 class ArbiterHost:
     """The arbiter and the quad's participant on one clock (module docstring).  The arbiter is
     created at the first :meth:`service` / :meth:`answer` (its quiet period starts then)."""
@@ -70,7 +76,11 @@ class ArbiterHost:
         self.mission = mission
         self.params = params if params is not None else ArbiterParams()
         self.arbiter: Arbiter | None = None
-        self.quad = Participant(Side.QUAD, self.params)
+        # the quad's participant talks to the arbiter in this process, for free: it polls
+        # every control tick rather than every renew period, so a revocation reaches it in
+        # one tick (a handover costs the rover's poll phase, not both sides')
+        self.quad = Participant(Side.QUAD, dataclasses.replace(
+            self.params, renew_period_s=QUAD_POLL_PERIOD_S))
         self.queries = 0
         self.operator_requests = 0
         self._now = float("-inf")

@@ -254,6 +254,13 @@ def _finite(*vals: float) -> bool:
     return all(math.isfinite(v) for v in vals)
 
 
+CONTROL_STREAMS = frozenset({
+    "STATUSTEXT", "HEARTBEAT", "SYS_STATUS", "EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT",
+    "HIGHRES_IMU", "ATTITUDE_TARGET", "LOCAL_POSITION_NED", "ATTITUDE"})
+"""The part of a tick's burst a companion controller reads every tick (attitude, position,
+thrust, IMU, flight state, home altitude, notices), sent first, ATTITUDE last."""
+
+
 class MavlinkAutopilot:
     """One emulated autopilot (see the module docstring)."""
 
@@ -350,7 +357,16 @@ class MavlinkAutopilot:
 
     def tick(self, now: float) -> tuple[TickResult, list[Any]]:
         """Run the flight-mode rules for the tick ending at ``now``; return the world's
-        setpoint / motor state and the stream messages due."""
+        setpoint / motor state and the stream messages due (:meth:`tick_split`'s two parts,
+        in the order the serve loop sends them)."""
+        res, control, rest = self.tick_split(now)
+        return res, control + rest
+
+    def tick_split(self, now: float) -> tuple[TickResult, list[Any], list[Any]]:
+        """:meth:`tick` with the burst in two: what a controller reads every tick
+        (:data:`CONTROL_STREAMS`, ATTITUDE last — the lockstep trigger), then the rest (GPS,
+        quaternion, odometry, HUD, battery, truth), which the serve loop sends after the
+        rover's odometry so that it overlaps the client's compute."""
         res = self.modes.tick(now, self.tick_dt_s, self._vs())
         out: list[Any] = [self.statustext(sev, text) for sev, text in res.notices]
         for _sev, text in res.notices:
@@ -364,17 +380,15 @@ class MavlinkAutopilot:
             if now + 1e-9 >= due:
                 out.extend(self._builders[name](self._snap))
                 self._next_due[name] = due + period if due + period > now else now + period
-        # the lockstep contract: a tick's burst ends with its ATTITUDE, so a client that
-        # answers on a new ATTITUDE time_boot_ms has every other message of the tick already
-        # (UDP on loopback and TCP keep the order)
-        att = [m for m in out if m.get_type() == "ATTITUDE"]
-        if att:
-            out = [m for m in out if m.get_type() != "ATTITUDE"] + att
         if self.telemetry_faults is not None:   # sensor faults on the wire (sitl/faults.py)
             out = self.telemetry_faults.apply(now, out)
-        if self.telemetry_faults is not None:   # sensor faults on the wire (sitl/faults.py)
-            out = self.telemetry_faults.apply(now, out)
-        return res, out
+        # the lockstep contract: the control part ends with the tick's ATTITUDE, so a client
+        # that answers on a new ATTITUDE time_boot_ms has every control message of the tick
+        # already (UDP on loopback and TCP keep the order)
+        control = [m for m in out if m.get_type() in CONTROL_STREAMS and
+                   m.get_type() != "ATTITUDE"] + [m for m in out if m.get_type() == "ATTITUDE"]
+        rest = [m for m in out if m.get_type() not in CONTROL_STREAMS]
+        return res, control, rest
 
     # -- receiving ----------------------------------------------------------------------
 

@@ -51,6 +51,9 @@ from sitl.mavlink_autopilot import MavlinkAutopilot, TruthSample
 log = logging.getLogger("sitl.mavlink")
 
 MAX_UDP_PEERS = 8
+LOCKSTEP_REPLY_WAIT_S = 0.02
+"""Lockstep: the longest wall-clock wait for a tick's outstanding Zenoh replies [s] (they
+take 0.1–1 ms on loopback; a dead peer costs this once per poll)."""
 MAX_TCP_BACKLOG_BYTES = 1 << 20
 
 
@@ -239,12 +242,15 @@ class ServeStats:
 
 class Server:
     """The loop (module docstring). ``tickers`` are called with the simulated time once per
-    tick before the physics advances (e.g. the Zenoh rover node's ``tick``)."""
+    tick before the physics advances, before the tick's MAVLink burst (e.g. the Zenoh rover
+    node's ``tick``: its odometry), ``late_tickers`` right after it (the node's ``flush``)."""
 
     def __init__(self, host: WorldHost, autopilot: MavlinkAutopilot, endpoints: Sequence[Endpoint],
                  *, tick_dt_s: float = 0.02, lockstep: bool = False, speedup: float = 1.0,
                  lockstep_timeout_s: float = 1.0, record: BinaryIO | None = None,
                  tickers: Sequence[Callable[[float], object]] = (),
+                 late_tickers: Sequence[Callable[[float], object]] = (),
+                 awaiting: Sequence[Callable[[], int]] = (),
                  signing: LinkSigning | None = None) -> None:
         if speedup <= 0:
             raise ValueError("speedup must be > 0")
@@ -256,6 +262,8 @@ class Server:
         self.lockstep_timeout_s = lockstep_timeout_s
         self._record = TlogWriter(record) if record is not None else None
         self._tickers = list(tickers)
+        self._late_tickers = list(late_tickers)
+        self._awaiting = list(awaiting)
         self.signing = signing
         """MAVLink 2 signing on every link (None: off): out signed, in checked first."""
         self._codec = Codec(autopilot.sysid, autopilot.compid)
@@ -348,14 +356,32 @@ class Server:
     def _tick_out(self) -> None:
         """Observe, run the autopilot, send the streams (stamped with the current time)."""
         self._observe()
-        res, msgs = self.ap.tick(self.t_s)
+        res, control, rest = self.ap.tick_split(self.t_s)
         self.host.setpoint = res.setpoint
         self.host.set_motors(res.motors_on)
         self._tick_ms = self.ap.time_boot_ms
         self._answered = False
-        for f in self._tickers:   # the rover's odometry first: Zenoh is the slower path
+        # what the client needs for the tick first -- the rover's odometry (Zenoh is the
+        # slower path), then the control burst ending with ATTITUDE -- and the rest while it
+        # computes
+        for f in self._tickers:
             f(self.t_s)
-        self._send(msgs)
+        self._send(control)
+        self._send(rest)
+        for f in self._late_tickers:
+            f(self.t_s)
+
+    def _await_replies(self) -> None:
+        """Lockstep: the tick's answer is in; wait (at most :data:`LOCKSTEP_REPLY_WAIT_S` of
+        wall time) for the answers to the polls the tick sent over Zenoh (the rover's arbiter
+        participant), which may trail the MAVLink answer -- so a reply is taken in at the next
+        tick whatever the wall-clock speed, and a handover lasts the same simulated time."""
+        waiting = [w for w in self._awaiting if w() > 0]
+        if not waiting:
+            return
+        until = time.monotonic() + LOCKSTEP_REPLY_WAIT_S
+        while any(w() > 0 for w in waiting) and time.monotonic() < until:
+            time.sleep(50e-6)
 
     def _advance(self) -> None:
         self.host.advance(self.tick_dt_s)
@@ -395,6 +421,8 @@ class Server:
                         if left <= 0:
                             break
                         self._poll(left)
+                    if self._answered:
+                        self._await_replies()
                     if not self._answered and not self._stop:
                         self.stats.lockstep_timeouts += 1
                         engaged = False

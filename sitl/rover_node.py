@@ -522,7 +522,9 @@ class RoverCore:
             dt = now_s - self._prev_yaw[0]
             wz = frames.wrap_pi(yaw - self._prev_yaw[1]) / dt
         self._prev_yaw = (now_s, yaw)
-        pose_cov, twist_cov = odom_covariances(self.params, dt)
+        if self._cov is None or self._cov[0] != dt:   # the same dt every tick at 50 Hz
+            self._cov = (dt, odom_covariances(self.params, dt))
+        pose_cov, twist_cov = self._cov[1]
         q = frames.yaw_enu_to_quat_enu_flu(yaw)
         msg = ros2.OdometryMsg(
             stamp_ns=stamp, frame_id=self.params.odom_frame_id,
@@ -533,6 +535,8 @@ class RoverCore:
             pose_covariance=pose_cov, twist_covariance=twist_cov)
         return Outgoing("odom", self.params.ros_topic(self.params.topics.odom), ros2.ODOMETRY,
                         ros2.encode_odometry(msg), stamp)
+
+    _cov: tuple[float, tuple[tuple[float, ...], tuple[float, ...]]] | None = None
 
     def _range(self, stamp: int, odom_xy: np.ndarray) -> Outgoing:
         obstacles = self.scenario.obstacles if self.scenario is not None else ()
@@ -665,6 +669,7 @@ class RoverNode:
         self._seq: dict[str, int] = {}
         self._gid: dict[str, bytes] = {}
         self._replies: collections.deque[bytes] = collections.deque(maxlen=64)
+        self._deferred = []
         self.query_timeout_s = 0.25
         """Wall-clock timeout of one arbiter ``get`` [s] (a lost reply is a lost poll)."""
         self.queries = 0
@@ -695,11 +700,23 @@ class RoverNode:
 
     def _on_reply(self, reply: Any) -> None:
         # Zenoh's thread: only enqueue (deque.append is atomic); the tick feeds the participant
+        self.replies_in += 1   # (an int's += under the GIL; read by awaiting_replies)
         ok = reply.ok
         if ok is None:
             self.query_errors += 1
             return
         self._replies.append(ok.payload.to_bytes())
+
+    replies_in = 0
+    """Replies (or errors) received from the arbiter, counted on Zenoh's thread."""
+
+    def awaiting_replies(self) -> int:
+        """Polls of the latest tick without their reply yet (one arbiter answers each; an
+        older poll that never got one -- a lost query, a dead arbiter -- is not waited for)."""
+        return max(0, self._tick_queries - (self.replies_in - self._replies_before))
+
+    _tick_queries = 0
+    _replies_before = 0
 
     def open(self) -> RoverNode:
         if self._session is not None:
@@ -766,7 +783,30 @@ class RoverNode:
                 att = sample.attachment
                 self.core.ingest_cmd_vel(sample.payload.to_bytes(),
                                          None if att is None else att.to_bytes(), now_s)
-        for o in self.core.tick(now_s):
+        outs = self.core.tick(now_s)
+        if self.defer_extras:   # odometry now, the rest in flush() (after the MAVLink burst)
+            self._deferred += [o for o in outs if o.topic != "odom"]
+            outs = [o for o in outs if o.topic == "odom"]
+        self._publish(outs)
+        # the arbiter's polls before the MAVLink burst, as the odometry: the companion then
+        # has them when it ticks, and answers within the tick (deferred, a poll lands in the
+        # companion's next tick or later, by wall-clock speed, and the handover's simulated
+        # length stops being reproducible)
+        self._queries(now_s)
+
+    defer_extras = False
+    """Publish only the odometry in :meth:`tick`, the other samples in :meth:`flush` (the
+    serve loop calls it after the tick's MAVLink burst, so that they overlap the companion's
+    compute instead of delaying its inputs)."""
+    _deferred: list[Outgoing]
+
+    def flush(self, now_s: float) -> None:
+        """What :meth:`tick` deferred (see :attr:`defer_extras`)."""
+        outs, self._deferred = self._deferred, []
+        self._publish(outs)
+
+    def _publish(self, outs: list[Outgoing]) -> None:
+        for o in outs:
             pub = self._pubs.get(o.topic)
             if pub is not None:
                 if self.core.keys.needs_attachment:
@@ -779,6 +819,9 @@ class RoverNode:
                     pub.put(o.payload)
             if self._recorder is not None:
                 self._recorder.write(o)
+
+    def _queries(self, now_s: float) -> None:
+        self._tick_queries, self._replies_before = 0, self.replies_in
         if self._session is not None:
             for q in self.core.arbiter_outgoing(now_s):   # now_s was read before sending
                 self.queries += 1
@@ -786,6 +829,7 @@ class RoverNode:
                     self._session.get(self.core.keys.arbiter, self._on_reply, payload=q,
                                       timeout=self.query_timeout_s,
                                       consolidation=zenoh.ConsolidationMode.NONE)
+                    self._tick_queries += 1
                 except Exception as e:   # a failed poll is a lost poll; the lease decides
                     self.query_errors += 1
                     log.debug("arbiter get failed: %s", e)

@@ -12,6 +12,7 @@ Sweeps use :func:`dataclasses.replace`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any, TypeVar
@@ -263,8 +264,10 @@ class SensorNoiseParams:
     def __post_init__(self) -> None:
         _validate_fields(self, nonneg=[f.name for f in dataclasses.fields(self)])
 
-    @property
+    @functools.cached_property
     def enabled(self) -> bool:
+        """Any noise at all (computed once: the parameters are frozen; sense reads it for
+        every sample)."""
         return any(np.any(np.asarray(getattr(self, f.name)) > 0)
                    for f in dataclasses.fields(self))
 
@@ -286,8 +289,9 @@ class WindParams:
     def __post_init__(self) -> None:
         _validate_fields(self, positive=["gust_time_constant_s"], nonneg=["gust_std_m_s"])
 
-    @property
+    @functools.cached_property
     def enabled(self) -> bool:
+        """Any wind at all (computed once: the parameters are frozen)."""
         return bool(np.any(np.asarray(self.steady_x_m_s) != 0)
                     or np.any(np.asarray(self.steady_y_m_s) != 0)
                     or np.any(np.asarray(self.gust_std_m_s) > 0))
