@@ -44,8 +44,8 @@ def test_run_circle_over_sockets_matches_in_process(tmp_path, autopilot, in_proc
           f"{in_process['rms_m']:.4f} m ({100 * rel:.1f} %); sync R {m['sync_index']:.4f} vs "
           f"{in_process['sync_index']:.4f}; handover jump {m['handover_jump_m']} m; "
           f"wall {doc['wall_time_s']:.0f} s; companion compute {doc.get('companion_compute_us')}")
-    # measured 1.2 % (PX4), 0.7 % (ArduPilot): what is left is the arbiter's handover (0.1–0.2 s
-    # after the scheduled switch, wall-clock paced) against the in-process instant switch
+    # measured 1.1 % (PX4), 1.0 % (ArduPilot): what is left is the arbiter's handover (the rover
+    # leads 0.14 s after the scheduled switch, its poll phase) against the in-process instant one
     assert rel < 0.02
     assert abs(m["sync_index"] - in_process["sync_index"]) < 0.01
     assert m["role_switches"] == 1 and max(m["handover_jump_m"]) < 0.05
