@@ -37,6 +37,7 @@ from protocols import arbiter, gate, ros2, traces, zenoh_keys
 from protocols.arbiter import Arbiter, ArbiterParams, Participant, Role, Side
 from protocols.errors import LocalProtocolError, RemoteProtocolError
 from protocols.mavlink import modes, setpoints, urls
+from protocols.mavlink import signing as sg
 from protocols.mavlink.codec import BadFrame, BadReason, Codec, Frame
 from protocols.mavlink.commands import CommandSender
 from protocols.mavlink.tlog import TlogReader, TlogWriter, mavproxy_link
@@ -667,3 +668,27 @@ def test_what_the_gate_passes_no_autopilot_flies_outside_the_envelope(
             continue
         assert gate.check_target(env, sp.pos_ned_m, sp.vel_ned_m_s, sp.acc_ned_m_s2, sp.yaw_rad,
                                  sp.yaw_rate_rad_s, rover_ned_m=(0.0, 0.0)) is None, (who, sp)
+
+
+# ============================================================================================
+# MAVLink 2 signing: sign/verify round trip, replay, and no damaged frame accepted or locking out
+
+@properties(handled_messages(), st.integers(0, 255), st.integers(0, sg.MAX_TIMESTAMP - 10),
+            st.integers(0, 255), st.integers(0, 7))
+def test_signed_frames_verify_once_and_no_damaged_copy_is_accepted_or_locks_out(
+        msg: Any, link_id: int, now_ts: int, at: int, bit: int) -> None:
+    key = bytes(range(32))
+    tx = sg.SigningState(sg.SigningParams(key, link_id=link_id))
+    rx = sg.SigningState(sg.SigningParams(key))
+    raw = Codec(1, 1).encode(msg)
+    first, second = tx.sign(raw, now_ts), tx.sign(raw, now_ts)
+    damaged = bytearray(first)
+    damaged[at % len(damaged)] ^= 1 << bit
+    c = Codec()
+    for ev in c.receive_frames(bytes(damaged)) + c.reset():
+        if isinstance(ev, Frame):  # the CRC does not cover the trailer: this path is reached
+            assert rx.check(ev, now_ts) is not sg.Verdict.ACCEPTED
+    for frame, want in ((first, sg.Verdict.ACCEPTED), (first, sg.Verdict.REPLAY),
+                        (second, sg.Verdict.ACCEPTED)):
+        (ev,) = c.receive_frames(frame) + c.reset()
+        assert isinstance(ev, Frame) and rx.check(ev, now_ts) is want
