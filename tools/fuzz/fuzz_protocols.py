@@ -5,20 +5,23 @@ One input, five targets (the first byte picks one):
 0. **MAVLink stream** — the bytes after it are a little program: junk runs, template frames
    (pymavlink-built, CRC-correct: the messages the project acts on), *crafted* frames (a
    message id the handlers know, a fuzzed payload, v1 or v2, signed or not, any sysid/compid,
-   and a correct CRC with CRC_EXTRA, so mutations reach the handlers and not only the framing)
-   and chunk boundaries.  The stream goes through :class:`protocols.mavlink.codec.Codec` once
+   and a correct CRC with CRC_EXTRA, so mutations reach the handlers and not only the framing;
+   optionally a valid signature with the link key) and chunk boundaries.  The stream goes through :class:`protocols.mavlink.codec.Codec` once
    whole and once split at the boundaries (same events; every byte in exactly one event), and
    every decoded message into the SITL's :class:`sitl.mavlink_autopilot.MavlinkAutopilot`
    (PX4 and ArduPilot, replies re-encoded), the companion's
-   :class:`companion.mavlink_state.TelemetryCache`, ``decode_position_target_local_ned``,
-   ``custom_mode_from_do_set_mode`` and :class:`protocols.mavlink.commands.CommandSender`.
+   :class:`companion.mavlink_state.TelemetryCache`, ``decode_position_target_local_ned``, the
+   semantic gate (:mod:`protocols.gate`), the signing check, ``custom_mode_from_do_set_mode``
+   and :class:`protocols.mavlink.commands.CommandSender`; then the companion's own
+   :class:`companion.mavlink_link.MavlinkLink` takes the pieces as datagrams.
 1. **tlog** — the same program with an 8-byte timestamp before each frame, through
    :class:`~protocols.mavlink.tlog.TlogReader` (whole vs chunked, byte accounting), then
    :func:`protocols.traces.mavlink_records`, ``observe_record`` and ``compare``.
 2. **ROS 2 CDR** — a valid Twist / TwistStamped / Odometry / Range encoding (little- or
    big-endian, 4-byte encapsulation header) with byte patches, special float64s, truncation
    or extension, or raw bytes, into the matching decoder; what decodes must be finite where
-   the codec promises it and must re-encode to the same value.
+   the codec promises it and must re-encode to the same value; Twists also into the SITL rover
+   node's ``RoverCore.ingest_cmd_vel``.
 3. **arbiter** — mutated or raw arbiter messages: ``decode`` (what decodes re-encodes to the
    same bytes) and both state machines' ``receive_bytes``, with a request outstanding so a
    fuzzed Reply reaches the grant path; EpochTags into the fencing checks.
