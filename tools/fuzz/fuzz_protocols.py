@@ -6,8 +6,8 @@ One input, five targets (the first byte picks one):
    (pymavlink-built, CRC-correct: the messages the project acts on), *crafted* frames (a
    message id the handlers know, a fuzzed payload, v1 or v2, signed or not, any sysid/compid,
    and a correct CRC with CRC_EXTRA, so mutations reach the handlers and not only the framing;
-   optionally a valid signature with the link key) and chunk boundaries.  The stream goes through :class:`protocols.mavlink.codec.Codec` once
-   whole and once split at the boundaries (same events; every byte in exactly one event), and
+   optionally a valid signature with the link key) and chunk boundaries.  The stream goes
+   through :class:`protocols.mavlink.codec.Codec` once whole and once split at the boundaries (same events; every byte in exactly one event), and
    every decoded message into the SITL's :class:`sitl.mavlink_autopilot.MavlinkAutopilot`
    (PX4 and ArduPilot, replies re-encoded), the companion's
    :class:`companion.mavlink_state.TelemetryCache`, ``decode_position_target_local_ned``, the
