@@ -7,12 +7,13 @@ One input, five targets (the first byte picks one):
    message id the handlers know, a fuzzed payload, v1 or v2, signed or not, any sysid/compid,
    and a correct CRC with CRC_EXTRA, so mutations reach the handlers and not only the framing;
    optionally a valid signature with the link key) and chunk boundaries.  The stream goes
-   through :class:`protocols.mavlink.codec.Codec` once whole and once split at the boundaries (same events; every byte in exactly one event), and
-   every decoded message into the SITL's :class:`sitl.mavlink_autopilot.MavlinkAutopilot`
-   (PX4 and ArduPilot, replies re-encoded), the companion's
-   :class:`companion.mavlink_state.TelemetryCache`, ``decode_position_target_local_ned``, the
-   semantic gate (:mod:`protocols.gate`), the signing check, ``custom_mode_from_do_set_mode``
-   and :class:`protocols.mavlink.commands.CommandSender`; then the companion's own
+   through :class:`protocols.mavlink.codec.Codec` once whole and once split at the boundaries
+   (same events; every byte in exactly one event), and every decoded message into the SITL's
+   :class:`sitl.mavlink_autopilot.MavlinkAutopilot` (PX4 and ArduPilot, replies re-encoded),
+   the companion's :class:`companion.mavlink_state.TelemetryCache`,
+   ``decode_position_target_local_ned``, the semantic gate (:mod:`protocols.gate`), the signing
+   check, ``custom_mode_from_do_set_mode`` and
+   :class:`protocols.mavlink.commands.CommandSender`; then the companion's own
    :class:`companion.mavlink_link.MavlinkLink` takes the pieces as datagrams.
 1. **tlog** — the same program with an 8-byte timestamp before each frame, through
    :class:`~protocols.mavlink.tlog.TlogReader` (whole vs chunked, byte accounting), then
