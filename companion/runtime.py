@@ -226,7 +226,34 @@ class Runtime:
             rover_odom_age_s=self.rover.odom_age(now), rover_alive=self.rover.alive,
             role_known=role_known, shutdown=self.stop_requested,
             mission_done=self._mission_done, on_ground=on_ground, armed=bool(hb and hb.armed),
-            vehicle_time_s=self.vehicle_time(now))
+            tether_fault=self._tether_watch(vt, odom), vehicle_time_s=self.vehicle_time(now))
+
+    def _tether_watch(self, vt: float, odom: RoverOdometry | None) -> str | None:
+        """The tether watchdog (``SupervisorConfig.max_tether_*``): why it trips, or None.
+        Span = the quad's telemetry position to the rover's odometry (ground level); force =
+        the core's last ESO estimate (while it drives). Either beyond its bound for
+        ``tether_fault_s`` of vehicle time trips it; it clears as soon as both are back."""
+        c = self.sup.config
+        why = None
+        pose = self._enu_pose()
+        if pose is not None and odom is not None:
+            rover = np.asarray(odom.pos_m, float).reshape(-1)
+            span = math.dist((float(pose[0]), float(pose[1]), float(pose[2])),
+                             (float(rover[0]), float(rover[1]), 0.0))
+            if span > c.max_tether_span_m:
+                why = f"tether span {span:.2f} m > {c.max_tether_span_m:g} m"
+        if why is None and self._last_out is not None and self.sup.state is sv.State.ACTIVE:
+            f = float(np.linalg.norm(self._last_out.force_on_quad_n[0]))
+            if f > c.max_tether_force_n:
+                why = f"tether force {f:.1f} N > {c.max_tether_force_n:g} N"
+        if why is None:
+            self._tether_bad_since = None
+            return None
+        if self._tether_bad_since is None:
+            self._tether_bad_since = vt
+        return why if vt - self._tether_bad_since >= c.tether_fault_s - 1e-9 else None
+
+    _tether_bad_since: float | None = None
 
     # -- one tick ---------------------------------------------------------------------------
 

@@ -21,10 +21,12 @@ Theory of operation (the table below is the whole state machine; a pair not in i
   control rate: PX4 accepts OFFBOARD only after a > 2 Hz stream for more than a second), then
   request the control mode (OFFBOARD / GUIDED), and wait for a HEARTBEAT showing it.
 - **ACTIVE** — the core drives: the quad's setpoint and the rover's cmd_vel per the roles.
-- **HOLD** — a link is lost, the roles are unknown, a command failed, a step timed out, or the
-  autopilot left the control mode: the quad is commanded into its hold mode (PX4 AUTO.LOITER,
-  ArduPilot LOITER or BRAKE) with the hold position still streamed, and the rover is sent zero
-  velocity. Resume (back through STREAMING, so PX4's > 1 s rule holds again) only after the
+- **HOLD** — a link is lost, the roles are unknown, a command failed, a step timed out, the
+  tether watchdog tripped (the pair farther apart than the tether allows, or the estimated
+  tension far beyond the mission's, for 0.2 s), or the autopilot left the control mode: the
+  quad is commanded into its hold mode (PX4 AUTO.LOITER, ArduPilot LOITER or BRAKE) with the
+  hold position still streamed, and the rover is sent zero velocity. Resume (back through
+  STREAMING, so PX4's > 1 s rule holds again) only after the
   links have been healthy for ``recover_s`` without a break. A hold caused by the autopilot
   leaving the control mode (a pilot or a failsafe took over) does not resume by itself unless
   ``resume_after_mode_loss``: the companion does not fight a pilot.
@@ -82,6 +84,9 @@ class Event(enum.Enum):
     SHUTDOWN = "SHUTDOWN"
     MISSION_DONE = "MISSION_DONE"
     """The mission's end with ``land_at_end``."""
+    TETHER_FAULT = "TETHER_FAULT"
+    """The pair is farther apart than a taut tether allows, or the estimated tether force is
+    beyond any the mission produces, for ``tether_fault_s``."""
     LANDED = "LANDED"
 
 
@@ -100,10 +105,10 @@ _MOVES: dict[State, dict[Event, State]] = {
                 E.SHUTDOWN: S.STOPPED},
     S.STREAMING: {E.MODE_CONFIRMED: S.ACTIVE, E.QUAD_LINK_LOST: S.HOLD,
                   E.ROVER_LINK_LOST: S.HOLD, E.NO_ROLE: S.HOLD, E.COMMAND_FAILED: S.HOLD,
-                  E.TIMEOUT: S.HOLD, E.SHUTDOWN: S.STOPPED},
+                  E.TIMEOUT: S.HOLD, E.SHUTDOWN: S.STOPPED, E.TETHER_FAULT: S.HOLD},
     S.ACTIVE: {E.MODE_LOST: S.HOLD, E.QUAD_LINK_LOST: S.HOLD, E.ROVER_LINK_LOST: S.HOLD,
                E.NO_ROLE: S.HOLD, E.COMMAND_FAILED: S.HOLD, E.SHUTDOWN: S.STOPPED,
-               E.MISSION_DONE: S.LANDING},
+               E.MISSION_DONE: S.LANDING, E.TETHER_FAULT: S.HOLD},
     S.HOLD: {E.LINKS_OK: S.STREAMING, E.SHUTDOWN: S.STOPPED},
     S.LANDING: {E.LANDED: S.STOPPED, E.TIMEOUT: S.STOPPED, E.COMMAND_FAILED: S.STOPPED,
                 E.SHUTDOWN: S.STOPPED},
@@ -186,6 +191,15 @@ class SupervisorConfig:
     recover_s: float = 1.0
     """Links healthy this long without a break before HOLD resumes [s]."""
     resume_after_mode_loss: bool = False
+    max_tether_span_m: float = 9.0
+    """Tether watchdog: the quad farther than this from the rover [m] (their telemetry) —
+    the gate's ``max_tether_m``: the rest length 6 m plus 3 m, where a taut tether pulls
+    76 N; the shipped scenarios reach 6.23 m."""
+    max_tether_force_n: float = 60.0
+    """Tether watchdog: the ESO's force estimate above this [N]; the shipped scenarios reach
+    6.6 N, an injected 4× snag 43 N (flown through); a quad flung 10 m off pulled 97 N."""
+    tether_fault_s: float = 0.2
+    """...for this long [s] (ten ticks: one wild sample is not a fault)."""
     land_at_end: bool = False
     """At the mission's end land (LANDING) instead of stopping in the hold mode (``--land``)."""
     land_timeout_s: float = 90.0
@@ -219,6 +233,9 @@ class Observation:
     shutdown: bool = False
     mission_done: bool = False
     """The mission has reached its end (with ``land_at_end``: land)."""
+    tether_fault: str | None = None
+    """Why the tether watchdog trips (span or force beyond its bound for ``tether_fault_s``,
+    judged by the runtime), or None."""
     on_ground: bool = False
     """EXTENDED_SYS_STATE says ON_GROUND (without it: below 0.3 m and disarmed)."""
     armed: bool = False
@@ -320,7 +337,7 @@ class Supervisor:
                 return E.TIMEOUT, f"not landed in {c.land_timeout_s} s"
             return E.TICK, ""
         quad_ok, rover_ok = self.quad_ok(o), self.rover_ok(o)
-        if quad_ok and rover_ok:
+        if quad_ok and rover_ok and o.tether_fault is None:
             if self._healthy_since is None:
                 self._healthy_since = now
         else:
@@ -333,6 +350,8 @@ class Supervisor:
             return E.MODE_LOST, f"autopilot left {o.control_mode} (now {o.mode})"
         if st in (S.STREAMING, S.ACTIVE) and not o.role_known:
             return E.NO_ROLE, "roles not granted"
+        if st in (S.STREAMING, S.ACTIVE) and o.tether_fault is not None:
+            return E.TETHER_FAULT, o.tether_fault
         if st is S.ACTIVE and o.mission_done and c.land_at_end:
             return E.MISSION_DONE, "mission complete: landing"
         if self._failed is not None and st in (S.TAKEOFF, S.STREAMING, S.ACTIVE):

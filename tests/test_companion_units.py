@@ -47,6 +47,8 @@ for _s in (S.STREAMING, S.ACTIVE):
 for _s in (S.TAKEOFF, S.STREAMING):
     EXPECTED_MOVES[(_s, E.TIMEOUT)] = S.HOLD
 EXPECTED_MOVES[(S.ACTIVE, E.MISSION_DONE)] = S.LANDING
+for _s in (S.STREAMING, S.ACTIVE):
+    EXPECTED_MOVES[(_s, E.TETHER_FAULT)] = S.HOLD
 for _e in (E.LANDED, E.TIMEOUT, E.COMMAND_FAILED):
     EXPECTED_MOVES[(S.LANDING, _e)] = S.STOPPED
 for _s in S:
@@ -246,6 +248,49 @@ def test_a_refused_land_stops_in_the_hold_mode_and_sigint_leaves_a_landing_alone
     g.sup.command_result(sv.Intent.LAND, True)
     d = g.step(altitude_m=4.0, in_air=True, mode="AUTO.LAND", shutdown=True)
     assert d.state is S.STOPPED and d.commands == ()
+
+
+def test_tether_fault_holds_and_blocks_the_resume_until_it_clears():
+    f = Flight(takeoff_alt_m=6.2)
+    f.to_active()
+    d = f.step(altitude_m=6.0, in_air=True, mode="OFFBOARD",
+               tether_fault="tether span 10.20 m > 9 m")
+    assert d.state is S.HOLD and d.commands == (sv.Intent.HOLD_MODE,)
+    assert d.transition.event is E.TETHER_FAULT and "10.20 m" in d.transition.reason
+    for _ in range(100):                                  # 2 s with the fault still there
+        d = f.step(altitude_m=6.0, in_air=True, mode="AUTO.LOITER",
+                   tether_fault="tether span 10.20 m > 9 m")
+    assert d.state is S.HOLD
+    for _ in range(60):                                   # cleared: resumes after recover_s
+        d = f.step(altitude_m=6.0, in_air=True, mode="AUTO.LOITER")
+    assert d.state is S.STREAMING
+
+
+def test_runtime_tether_watchdog_span_and_force_for_two_tenths():
+    """The runtime's watchdog: span from the quad's telemetry to the rover's odometry, force
+    from the core's estimate; each must persist tether_fault_s (vehicle clock)."""
+    import dataclasses as dc
+
+    import numpy as np
+    from test_gate import _runtime
+
+    from companion.core.telemetry import RoverOdometry
+    rt, _core, _buf, _d = _runtime(rover_xy=(0.0, 0.0))
+    near = RoverOdometry(pos_m=np.array([[1.0, 2.0]]), yaw_rad=np.zeros(1), speed_m_s=np.zeros(1))
+    far = dc.replace(near, pos_m=np.array([[1.0, 12.0]]))        # 11.7 m from the quad
+    assert rt._tether_watch(10.0, near) is None
+    assert rt._tether_watch(10.0, far) is None                  # not yet: 0 s
+    assert rt._tether_watch(10.18, far) is None
+    why = rt._tether_watch(10.2, far)
+    assert why is not None and "span" in why
+    assert rt._tether_watch(10.22, near) is None                # clears at once
+    rt._outputs(_d, 1.0, True)                                  # a core step: a force estimate
+    out = rt._last_out
+    rt._last_out = dc.replace(out, force_on_quad_n=np.array([[0.0, 70.0, 0.0]]))
+    rt.sup.state = S.ACTIVE
+    assert rt._tether_watch(11.0, near) is None
+    why = rt._tether_watch(11.2, near)
+    assert why is not None and "force 70.0 N" in why
 
 
 def test_shutdown_commands_hold_mode_when_flying():
