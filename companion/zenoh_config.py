@@ -12,7 +12,7 @@ Without a configuration file we therefore set, explicitly:
 - ``listen/endpoints`` = the caller's loopback default (peer and router modes only; a client
   never listens);
 - ``scouting/multicast/enabled`` = false;
-- ``transport/link/tx/lease`` = 1000 ms (keep-alive every lease/4 = 250 ms), so a frozen or
+- ``transport/link/tx/lease`` = 800 ms (keep-alive every lease/4 = 200 ms), so a frozen or
   unplugged peer is dropped, and its liveliness tokens deleted, in about one second.
 
 With ``--zenoh-config FILE.json5`` the file is the base and *none* of those defaults is
@@ -36,9 +36,13 @@ from typing import Any
 import zenoh
 
 MODES = ("peer", "client", "router")
-DEFAULT_LEASE_MS = 1000
-"""Link lease [ms]: a silent peer is declared gone after about this long (reliability.md §5.5:
-992 ms measured with 1000, 9 991 ms with Zenoh's default 10 000)."""
+DEFAULT_LEASE_MS = 800
+"""Link lease [ms]: a silent peer is declared gone after about this long. 800 so that a frozen
+peer is noticed within the 1.1 s the reliability goal asks, with room for a loaded machine:
+with 1000 it took 943–1005 ms, once 1 199 ms under load; with 800, 700–761 ms
+(docs/reliability.md §4; ../shared/reference/reliability.md §5.5: 992 ms with 1000, 9 991 ms
+with Zenoh's default 10 000). The keep-alives (lease/4 = 200 ms) come from Zenoh's own threads,
+so a busy Python process does not starve them."""
 
 
 class ZenohConfigError(ValueError):

@@ -22,13 +22,13 @@ def test_defaults_are_a_loopback_peer_without_scouting_and_a_1s_lease():
         "mode": '"peer"',
         "listen/endpoints": json.dumps(LOOP),
         "scouting/multicast/enabled": "false",
-        "transport/link/tx/lease": "1000",
+        "transport/link/tx/lease": "800",
     }
     cfg = zc.build_config(zc.ZenohOptions(), LOOP)
     assert json.loads(cfg.get_json("mode")) == "peer"
     assert json.loads(cfg.get_json("listen/endpoints")) == LOOP
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
-    assert json.loads(cfg.get_json("transport/link/tx/lease")) == 1000
+    assert json.loads(cfg.get_json("transport/link/tx/lease")) == 800
 
 
 def test_flags_override_the_defaults():

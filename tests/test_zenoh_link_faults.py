@@ -9,8 +9,8 @@ Three measurements, each over several trials, every process started here stopped
    scheduling of three processes.  With the shipped files (both clients of a router, lease
    800 ms) the bound is the requirement, 1.1 s: 300 ms for the scheduling of a loaded 2-core
    machine and the 5 ms poll.  With the project's default flags (rover a listening peer,
-   companion connecting, lease 1000 ms) it is measured too, bounded by lease + 300 ms: under
-   load it exceeds 1.1 s (1.2 s seen), which is why the shipped files use 800 ms.
+   companion connecting) the bound is the same 1.1 s: their lease is 800 ms too since, at
+   1000 ms, detection took 943–1 005 ms and once 1 199 ms under load.
 2. **After a router restart, data flows again within 2 s, with no stale samples.**  Router
    (child process) SIGKILLed and started again on the same port; rover (RoverNode) and
    companion (RoverLink) are its clients in this process, ticked in real time.  Recovery is
@@ -126,7 +126,7 @@ def _freeze_trials(rover: RoverProcess, link: RoverLink, n: int) -> list[float]:
     return out
 
 
-DEFAULTS = "peer, default flags (lease 1000 ms)"
+DEFAULTS = "peer, default flags (lease 800 ms)"
 SHIPPED = "clients of a router, shipped usrpwd files (lease 800 ms)"
 
 
@@ -161,7 +161,7 @@ def test_a_frozen_rover_is_noticed_within_1_1_s(tmp_path: Path) -> None:
         print(f"\n[frozen rover, {name}] SIGSTOP -> RoverLink.alive false: "
               + ", ".join(f"{1e3 * d:.0f}" for d in ds) + " ms")
     assert all(0.0 < d < FROZEN_NOTICED_S for d in results[SHIPPED]), results
-    assert all(0.0 < d < 1.0 + 0.3 for d in results[DEFAULTS]), results
+    assert all(0.0 < d < 1.1 for d in results[DEFAULTS]), results   # the goal itself
 
 
 # --- shared: a lockstep or real-time rig ------------------------------------------------------
