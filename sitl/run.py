@@ -116,7 +116,7 @@ def _commands(plan: RunPlan, sc: scenario.Scenario,
               proxy_port: int | None = None) -> tuple[list[str], list[str], int]:
     """serve's and the companion's command lines and the companion's MAVLink UDP port (PX4;
     0 for TCP). With ``proxy_port`` serve sends there instead (a chaos proxy forwards)."""
-    zport, cport = _free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_STREAM)
+    zport = _free_port(socket.SOCK_STREAM)   # the companion listens on an ephemeral port
     if plan.autopilot == "px4":
         mport = _free_port(socket.SOCK_DGRAM)
         serve_ep = f"udpout:127.0.0.1:{mport if proxy_port is None else proxy_port}"
@@ -146,7 +146,7 @@ def _commands(plan: RunPlan, sc: scenario.Scenario,
     params = plan.out / "core_params.toml"
     _write_params(params, {**plan.core_overrides, "variant": plan.variant})
     companion = ["-m", "companion", "--mavlink", comp_ep, "--zenoh", f"tcp/127.0.0.1:{zport}",
-                 "--zenoh-listen", f"tcp/127.0.0.1:{cport}", "--scenario", plan.scenario_path,
+                 "--zenoh-listen", "tcp/127.0.0.1:0", "--scenario", plan.scenario_path,
                  "--params", str(params), "--takeoff", repr(sc.quad_altitude_m),
                  "--origin", f"{q0[0]!r},{q0[1]!r}",
                  *(("--lockstep",) if (not plan.realtime if plan.companion_lockstep is None
@@ -315,12 +315,7 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
         sc = dataclasses.replace(sc, seed=seed)
     variant = variant or sc.variants[0]
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("quad.tlog", "companion.tlog"):
-        (out / stale).unlink(missing_ok=True)
-    bag = out / "rover.mcap"
-    if bag.exists():
-        import shutil
-        shutil.rmtree(bag)
+    _clear_recordings(out)
     scen_path = name_or_path if name_or_path in scenario.BUILTINS else str(
         Path(name_or_path).resolve())
     overrides = {**sc.params, **dict(overrides or {})}
@@ -330,6 +325,12 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
                    core_overrides={k: v for k, v in c_over.items() if k not in sc.params},
                    realtime=realtime, serve_extra=tuple(serve_extra),
                    companion_lockstep=companion_lockstep)
+    # in real time the SITL's clock runs from its start: give it its first ticks (the world
+    # kernel's first call loads its compiled code, ≈ 1 s) before the companion connects, or
+    # that gap is a telemetry loss (a hold) in the middle of the takeoff. Lockstep keeps 0.5 s:
+    # the in-process twin's pre-roll assumes control at ≈ 6.2 s of simulated time, and the
+    # SITL freewheels until the first answer
+    settle_s = 2.5 if realtime else 0.5
     proxy = None
     with contextlib.ExitStack() as stack:
         if chaos is not None:
@@ -339,17 +340,41 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
             proxy = ChaosProxy(("127.0.0.1", proxy_port), ("127.0.0.1", comp_port),
                                fwd=chaos[0], back=chaos[1], seed=chaos[2]).start()
             stack.callback(proxy.stop)
+            wall0 = _run_processes(serve_cmd, comp_cmd, out, timeout_s, mission_start_s,
+                                   progress, settle_s=settle_s)
         else:
-            serve_cmd, comp_cmd, _ = _commands(plan, sc)
-        # in real time the SITL's clock runs from its start: give it its first ticks (the
-        # world kernel's first call loads its compiled code, ≈ 1 s) before the companion
-        # connects, or that gap is a telemetry loss (a hold) in the middle of the takeoff.
-        # Lockstep keeps 0.5 s: the in-process twin's pre-roll assumes control at ≈ 6.2 s
-        # of simulated time, and the SITL freewheels until the first answer
-        wall0 = _run_processes(serve_cmd, comp_cmd, out, timeout_s, mission_start_s,
-                               progress, settle_s=2.5 if realtime else 0.5)
+            for attempt in range(PORT_ATTEMPTS):
+                serve_cmd, comp_cmd, _ = _commands(plan, sc)
+                try:
+                    wall0 = _run_processes(serve_cmd, comp_cmd, out, timeout_s,
+                                           mission_start_s, progress, settle_s=settle_s)
+                    break
+                except RunError:
+                    # a port chosen free was taken before the process bound it (another job
+                    # on the machine): fresh ports, fresh recordings
+                    if attempt + 1 == PORT_ATTEMPTS or not _port_taken(out):
+                        raise
+                    _clear_recordings(out)
     return _finish(out, sc, overrides, variant, autopilot, mission_start_s, wall0, figures,
                    None if proxy is None else proxy.summary())
+
+
+def _clear_recordings(out: Path) -> None:
+    for stale in ("quad.tlog", "companion.tlog"):
+        (out / stale).unlink(missing_ok=True)
+    bag = out / "rover.mcap"
+    if bag.exists():
+        import shutil
+        shutil.rmtree(bag)
+
+
+def _port_taken(out: Path) -> bool:
+    return any("Address already in use" in (out / f).read_text(errors="replace")
+               for f in ("serve.log", "companion.log") if (out / f).exists())
+
+
+PORT_ATTEMPTS = 3
+"""``run_end_to_end`` tries again with fresh ports when one it chose was taken meanwhile."""
 
 
 def _run_processes(serve_cmd: list[str], comp_cmd: list[str], out: Path, timeout_s: float,

@@ -169,3 +169,18 @@ def wait_log(path: Path, pattern: str, timeout: float,
             break
         time.sleep(0.05)
     raise AssertionError(f"{pattern!r} not in {path.name}:\n{path.read_text()[-3000:]}")
+
+
+def lead_intervals(changes: list[tuple[str, float]], end: float) -> list[tuple[float, float]]:
+    """[(start, end)] of the LEAD spells in a list of (role, time) changes (``end`` closes an
+    open one): the intervals the two-leaders checks compare."""
+    out, start = [], None
+    for role, t in changes:
+        if role == "lead" and start is None:
+            start = t
+        elif role != "lead" and start is not None:
+            out.append((start, t))
+            start = None
+    if start is not None:
+        out.append((start, end))
+    return out

@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 import pytest
-from sitl_mavlink_helpers import free_port, process, wait_log
+from sitl_mavlink_helpers import free_port, lead_intervals, process, wait_log
 
 from protocols import ros2
 from protocols.mavlink.tlog import TlogReader
@@ -121,19 +121,6 @@ def commands(tmp_path: Path):
             "--scenario", str(scen), "--takeoff", "6.2", "--lockstep",
             "--mission-start", str(MISSION_START), "--record", str(tmp_path / "c.tlog")]
     return serve, comp, f"tcp/127.0.0.1:{zport}"
-
-
-def lead_intervals(changes: list[tuple[str, float]], end: float) -> list[tuple[float, float]]:
-    out, start = [], None
-    for role, t in changes:
-        if role == "lead" and start is None:
-            start = t
-        elif role != "lead" and start is not None:
-            out.append((start, t))
-            start = None
-    if start is not None:
-        out.append((start, end))
-    return out
 
 
 @pytest.mark.timeout(120)

@@ -95,6 +95,22 @@ def companion_args(mavlink: str, zenoh_port: int, listen_port: int, scen: Path, 
             "--takeoff", "6.2", "--record", str(tlog), *extra]
 
 
+def lockstep_pair(autopilot: str) -> tuple[int, int, list[str], str]:
+    """Free ports and the serve command for a lockstep SITL of ``autopilot`` (PX4: UDP as PX4
+    SITL, ArduPilot: TCP as ArduPilot SITL): (Zenoh port, companion's Zenoh port, serve args,
+    the companion's MAVLink URL)."""
+    zport, cport = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
+    if autopilot == "px4":
+        mport = free_port()
+        serve_ep, comp_ep = f"udpout:127.0.0.1:{mport}", f"udpin:127.0.0.1:{mport}"
+    else:
+        mport = free_port(socket.SOCK_STREAM)
+        serve_ep, comp_ep = f"tcpin:127.0.0.1:{mport}", f"tcp:127.0.0.1:{mport}"
+    serve = ["-m", "sitl", "serve", "--lockstep", "--autopilot", autopilot, "--mavlink",
+             serve_ep, "--rover-start", "0,0,0", "--zenoh-listen", f"tcp/127.0.0.1:{zport}"]
+    return zport, cport, serve, comp_ep
+
+
 HOLD = {"px4": (4 << 16) | (3 << 24), "ardupilot": 5}        # AUTO.LOITER, LOITER
 CONTROL = {"px4": 6 << 16, "ardupilot": 4}                   # OFFBOARD, GUIDED
 
@@ -104,16 +120,8 @@ CONTROL = {"px4": 6 << 16, "ardupilot": 4}                   # OFFBOARD, GUIDED
 def test_flies_the_mission_and_sigint_leaves_hold_and_rover_stopped(tmp_path, autopilot):
     scen = tmp_path / "scen.toml"
     scen.write_text(SCENARIO)
-    zport, cport = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
+    zport, cport, serve, comp_ep = lockstep_pair(autopilot)
     tlog = tmp_path / "companion.tlog"
-    if autopilot == "px4":
-        mport = free_port()
-        serve_ep, comp_ep = f"udpout:127.0.0.1:{mport}", f"udpin:127.0.0.1:{mport}"
-    else:
-        mport = free_port(socket.SOCK_STREAM)
-        serve_ep, comp_ep = f"tcpin:127.0.0.1:{mport}", f"tcp:127.0.0.1:{mport}"
-    serve = ["-m", "sitl", "serve", "--lockstep", "--autopilot", autopilot, "--mavlink",
-             serve_ep, "--rover-start", "0,0,0", "--zenoh-listen", f"tcp/127.0.0.1:{zport}"]
     clog = tmp_path / "companion.log"
     with process(serve, tmp_path / "serve.log") as sp:
         time.sleep(1.0)
@@ -267,16 +275,8 @@ def test_land_at_the_mission_end_exits_on_the_ground_disarmed(tmp_path, autopilo
     disarmed at the end and no hold mode was requested after the land command."""
     scen = tmp_path / "scen.toml"
     scen.write_text(LAND_SCENARIO)
-    zport, cport = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
+    zport, cport, serve, comp_ep = lockstep_pair(autopilot)
     tlog = tmp_path / "companion.tlog"
-    if autopilot == "px4":
-        mport = free_port()
-        serve_ep, comp_ep = f"udpout:127.0.0.1:{mport}", f"udpin:127.0.0.1:{mport}"
-    else:
-        mport = free_port(socket.SOCK_STREAM)
-        serve_ep, comp_ep = f"tcpin:127.0.0.1:{mport}", f"tcp:127.0.0.1:{mport}"
-    serve = ["-m", "sitl", "serve", "--lockstep", "--autopilot", autopilot, "--mavlink",
-             serve_ep, "--rover-start", "0,0,0", "--zenoh-listen", f"tcp/127.0.0.1:{zport}"]
     clog = tmp_path / "companion.log"
     with process(serve, tmp_path / "serve.log") as sp:
         time.sleep(1.0)

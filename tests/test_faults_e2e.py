@@ -306,7 +306,9 @@ def test_frozen_or_killed_companion_autopilot_holds_after_1s_rover_stops_after_h
     if sig == signal.SIGSTOP:
         # the companion comes back to a quad its autopilot put in Hold: it holds too (its
         # watchdogs saw the gap) and takes over again only after 1 s of healthy links
-        trs = [tr for tr in _transitions(clog) if tr[4] > t_cont]
+        # (after the SIGSTOP, not the SIGCONT: the companion may finish a tick whose clock it
+        # read before it was stopped, and log its HOLD with that earlier time -- seen in CI)
+        trs = [tr for tr in _transitions(clog) if tr[4] > t_sig]
         print("after SIGCONT:", [(a, b, c, round(w - t_cont, 2)) for a, b, c, _r, w, _v in trs])
         assert trs and trs[0][1] == "HOLD"
         back = [tr for tr in trs if tr[1] == "ACTIVE"]

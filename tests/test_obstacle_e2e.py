@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sitl_mavlink_helpers import lead_intervals
 
 from companion import scenario as scn
 from protocols.mavlink.tlog import TlogReader
@@ -91,19 +92,6 @@ detection_range_m = 2.0
 QUAD_ROLE = re.compile(r"event=role side=quad role=(\w+) epoch=(\d+) t_vehicle=([\d.]+)")
 ROVER_ROLE = re.compile(r"event=role side=rover role=(\w+) epoch=(\d+) t_sim=([\d.]+) "
                         r"mission_t=(-?[\d.]+) last_reply_t_sim=[\d.-]+ wants_lead=(\w+)")
-
-
-def lead_intervals(changes: list[tuple[str, float]], end: float) -> list[tuple[float, float]]:
-    out, start = [], None
-    for role, t in changes:
-        if role == "lead" and start is None:
-            start = t
-        elif role != "lead" and start is not None:
-            out.append((start, t))
-            start = None
-    if start is not None:
-        out.append((start, end))
-    return out
 
 
 def rover_odometry(bag: Path) -> np.ndarray:

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 import pytest
-from sitl_mavlink_helpers import free_port, process, wait_log
+from sitl_mavlink_helpers import free_port, lead_intervals, process, wait_log
 
 from protocols import operator as op
 
@@ -65,19 +65,6 @@ ROVER_ROLE = re.compile(r"event=role side=rover role=(\w+) epoch=(\d+) t_sim=([\
 OPERATOR = re.compile(r"event=operator command=(\w+|-) status=(\w+) request_id=\d+ "
                       r"operator=(\w+|-) desired=(\w+) holder=(\w+|-) epoch=(\d+) "
                       r"arbiter=\S+ t_vehicle=([\d.nan]+)")
-
-
-def lead_intervals(changes: list[tuple[str, float]], end: float) -> list[tuple[float, float]]:
-    out, start = [], None
-    for role, t in changes:
-        if role == "lead" and start is None:
-            start = t
-        elif role != "lead" and start is not None:
-            out.append((start, t))
-            start = None
-    if start is not None:
-        out.append((start, end))
-    return out
 
 
 def role_cmd(command: str, endpoint: str) -> subprocess.CompletedProcess[str]:
