@@ -200,7 +200,7 @@ def test_killing_the_companion_holds_the_rover_within_its_lease(tmp_path):
         try:
             with process(comp, clog) as cp:
                 wait_log(slog, r"event=role side=rover role=lead", 90, cp)
-                wait_log(clog, r"event=status state=ACTIVE .*mission_t=1[2-9]\.", 60, cp)
+                wait_log(clog, r"event=status state=ACTIVE .*mission_t=1[1-9]\.", 60, cp)
                 with tap._lock:
                     moving = [s for s in tap.out[-50:] if abs(s[2]) > 0.05]
                 assert moving, "the rover is not driving before the kill"

@@ -106,7 +106,7 @@ def test_operator_hands_the_lead_to_the_rover_and_back(tmp_path):
     with process(serve, slog) as sp, process(comp, clog) as cp:
         # the quad leads on the schedule, in the mission for a few seconds
         wait_log(clog, r"event=role side=quad role=lead", 60, cp)
-        wait_log(clog, r"event=status state=ACTIVE .*mission_t=[4-9]\.", 60, cp)
+        wait_log(clog, r"event=status state=ACTIVE .*mission_t=([4-9]|[1-9]\d+)\.", 60, cp)
         bad = garbage_query(cep)
         to_rover = role_cmd("rover", cep)
         assert to_rover.returncode == 0, (to_rover.stdout, to_rover.stderr)

@@ -52,7 +52,7 @@ def test_signed_pair_flies_and_a_keyless_companion_gets_no_setpoint_accepted(tmp
                               str(_key(tmp_path / "companion.key")))
         with process(args, c1log) as cp:
             wait_log(c1log, r"to=ACTIVE", 90, cp)
-            wait_log(c1log, r"event=status state=ACTIVE .*mission_t=[2-9]\.", 30, cp)
+            wait_log(c1log, r"event=status state=ACTIVE .*mission_t=([2-9]|[1-9]\d+)\.", 30, cp)
             os.kill(cp.pid, signal.SIGINT)
             assert cp.wait(10) == 0
         t_keyless = time.time()
