@@ -40,9 +40,10 @@ DURATION_S = 30.0
 LINK = ChaosConfig(loss=0.2, delay_s=0.001, jitter_s=0.199)
 GOAL = 1.20
 """The issue's bound on RMS(lossy) / RMS(clean)."""
-GUARD = 3.0
-"""The regression guard: measured 1.91, 2.58 and 1.48 for this 30 s circle (1.44 for 40 s) on
-this machine, a real-time run's spread; see docs/reliability.md §5."""
+GUARD = 5.0
+"""The regression guard: measured 1.91, 2.58, 1.48 and 2.94 (a CI run) for this 30 s circle
+(1.44 for 40 s) on this machine, a real-time run's spread; a divergence, as one setpoint-loss
+run showed (≈ 20×), still fails it. See docs/reliability.md §5."""
 
 
 def short_circle(path: Path) -> Path:
