@@ -24,7 +24,8 @@ CMD_VEL_TYPES = {"twist": "geometry_msgs/msg/Twist",
                  "twist_stamped": "geometry_msgs/msg/TwistStamped"}
 
 
-def _positive(text: str) -> float:
+def positive_number(text: str) -> float:
+    """argparse type: a finite number > 0 (shared by the companion's subcommands)."""
     try:
         v = float(text)
     except ValueError:
@@ -87,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="who leads: the role arbiter (hosted here as a Zenoh queryable on "
                    "<namespace>/arbiter; the rover runs the other participant), or the "
                    "scenario's trigger alone (for a rover without an arbiter participant)")
-    p.add_argument("--takeoff", type=_positive, default=None, metavar="ALT",
+    p.add_argument("--takeoff", type=positive_number, default=None, metavar="ALT",
                    help="arm and take off to ALT m above home when landed; without it the "
                    "companion only joins a quad that is already flying")
     p.add_argument("--land", action="store_true",
@@ -97,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--origin", type=_xyz, default=(0.0, 0.0, 0.0), metavar="X,Y[,Z]",
                    help="the autopilot's local origin (home) in the scenario's / rover's ENU "
                    "frame [m]")
-    p.add_argument("--rate", type=_positive, default=50.0, metavar="HZ",
+    p.add_argument("--rate", type=positive_number, default=50.0, metavar="HZ",
                    help="control rate (also the core's control period)")
     p.add_argument("--lockstep", action="store_true",
                    help="answer every telemetry tick as soon as it arrives (SITL lockstep) "
@@ -106,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the autopilot's clock at which mission time 0 is [s] (agree it with "
                    "the SITL's --mission-start); default: the mission starts when the "
                    "companion takes control")
-    p.add_argument("--duration", type=_positive, default=None, metavar="S",
+    p.add_argument("--duration", type=positive_number, default=None, metavar="S",
                    help="stop after S s of the autopilot's clock (default: the mission's end "
                    "or a signal)")
     p.add_argument("--record", default=None, metavar="FILE.tlog",

@@ -26,20 +26,11 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+from companion.cli import DEFAULT_ZENOH, positive_number
+
 CHOICES = {"quad": "LEAD_QUAD", "rover": "LEAD_ROVER", "hold": "HOLD", "clear": "CLEAR"}
-DEFAULT_ZENOH = "tcp/127.0.0.1:7448"
 RETRY_S = 0.2
 EXIT_ACCEPTED, EXIT_REFUSED, EXIT_USAGE, EXIT_NO_REPLY = 0, 1, 2, 3
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
-    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     zenoh_config.add_zenoh_arguments(p, default_listen="tcp/127.0.0.1:0")
     p.add_argument("--namespace", default="", help="the pair's namespace (the companion's "
                    "--namespace)")
-    p.add_argument("--timeout", type=_positive, default=3.0, metavar="S",
+    p.add_argument("--timeout", type=positive_number, default=3.0, metavar="S",
                    help="give up without a reply after S s of wall time")
     p.add_argument("--request-id", type=int, default=None, metavar="N",
                    help="u32 echoed in the reply (default: from the wall clock)")
