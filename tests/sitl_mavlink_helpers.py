@@ -184,3 +184,15 @@ def lead_intervals(changes: list[tuple[str, float]], end: float) -> list[tuple[f
     if start is not None:
         out.append((start, end))
     return out
+
+
+def circle_scenario(name: str, duration_s: float, switch_times_s: tuple[float, ...] = ()) -> str:
+    """The e2e tests' scenario TOML: a 1 m circle about (0, 1) in 20 s for both vehicles, the
+    quad at 6.2 m, leading first; ``switch_times_s`` hand the lead over on that schedule."""
+    switches = (f"switch_times_s = [{', '.join(repr(t) for t in switch_times_s)}]\n"
+                if switch_times_s else "")
+    path = ('kind = "circle"\ncenter_m = [0.0, 1.0]\nradius_m = 1.0\nperiod_s = 20.0\n'
+            'phase_rad = -1.5707963267948966\n')
+    return (f'\nname = "{name}"\nduration_s = {duration_s!r}\nquad_altitude_m = 6.2\n'
+            f'[quad_path]\n{path}[rover_path]\n{path}'
+            f'[roles]\ntrigger = "schedule"\ninitial = "quad"\n{switches}')

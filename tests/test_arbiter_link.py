@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from sitl_mavlink_helpers import circle_scenario
 
 from companion import mission as mi
 from companion import scenario as scn
@@ -24,27 +25,7 @@ from sitl.rover_node import REASON_FENCED, RoverCore, RoverNodeParams
 DT = 0.02
 LEASE = arb.ArbiterParams()
 
-SCHEDULE = """
-name = "t-circle"
-duration_s = 20.0
-quad_altitude_m = 6.2
-[quad_path]
-kind = "circle"
-center_m = [0.0, 1.0]
-radius_m = 1.0
-period_s = 20.0
-phase_rad = -1.5707963267948966
-[rover_path]
-kind = "circle"
-center_m = [0.0, 1.0]
-radius_m = 1.0
-period_s = 20.0
-phase_rad = -1.5707963267948966
-[roles]
-trigger = "schedule"
-initial = "quad"
-switch_times_s = [3.0]
-"""
+SCHEDULE = circle_scenario('t-circle', 20.0, (3.0,))
 
 OBSTACLE = SCHEDULE.replace('trigger = "schedule"', 'trigger = "obstacles"').replace(
     "switch_times_s = [3.0]", "detection_range_m = 1.5") + """

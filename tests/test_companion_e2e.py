@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import pytest
-from sitl_mavlink_helpers import free_port, process, wait_log
+from sitl_mavlink_helpers import circle_scenario, free_port, process, wait_log
 
 from protocols import ros2
 from protocols.mavlink.tlog import TlogReader
@@ -32,26 +32,7 @@ from protocols.mavlink.tlog import TlogReader
 pytestmark = pytest.mark.e2e
 ROOT = Path(__file__).resolve().parents[1]
 TICK_S = 0.02
-SCENARIO = """
-name = "e2e-circle"
-duration_s = 60.0
-quad_altitude_m = 6.2
-[quad_path]
-kind = "circle"
-center_m = [0.0, 1.0]
-radius_m = 1.0
-period_s = 20.0
-phase_rad = -1.5707963267948966
-[rover_path]
-kind = "circle"
-center_m = [0.0, 1.0]
-radius_m = 1.0
-period_s = 20.0
-phase_rad = -1.5707963267948966
-[roles]
-trigger = "schedule"
-initial = "quad"
-"""
+SCENARIO = circle_scenario('e2e-circle', 60.0)
 
 
 class CmdVelTap:
@@ -263,7 +244,7 @@ def test_killing_the_rover_node_holds_the_quad_within_a_second(tmp_path, sig):
     assert hb[0] - t_kill_wall <= 1.0 + TICK_S + 0.03
 
 
-LAND_SCENARIO = SCENARIO.replace("duration_s = 60.0", "duration_s = 8.0")
+LAND_SCENARIO = circle_scenario("e2e-circle", 8.0)
 LANDED = {"px4": 1, "ardupilot": 1}   # EXTENDED_SYS_STATE MAV_LANDED_STATE_ON_GROUND
 
 

@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 
 import pytest
-from sitl_mavlink_helpers import free_port, process, wait_log
+from sitl_mavlink_helpers import circle_scenario, free_port, process, wait_log
 
 from protocols import ros2
 from protocols.mavlink.tlog import TlogReader
@@ -43,26 +43,7 @@ NET_S = 0.03
 """Loopback delivery and scheduling on 2 loaded cores, on top of a deadline + one tick (the
 margin tests/test_companion_e2e.py uses)."""
 OFFBOARD, LOITER = 6 << 16, (4 << 16) | (3 << 24)
-SCENARIO = """
-name = "e2e-faults"
-duration_s = 300.0
-quad_altitude_m = 6.2
-[quad_path]
-kind = "circle"
-center_m = [0.0, 1.0]
-radius_m = 1.0
-period_s = 20.0
-phase_rad = -1.5707963267948966
-[rover_path]
-kind = "circle"
-center_m = [0.0, 1.0]
-radius_m = 1.0
-period_s = 20.0
-phase_rad = -1.5707963267948966
-[roles]
-trigger = "schedule"
-initial = "quad"
-"""
+SCENARIO = circle_scenario('e2e-faults', 300.0)
 TRANSITION = re.compile(r"event=state_change from=(\w+) to=(\w+) cause=(\w+) reason='([^']*)' "
                         r"t_wall=([\d.]+) t_vehicle=([\d.]+)")
 
