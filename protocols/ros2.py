@@ -317,10 +317,124 @@ def encode_twist_stamped(cmd: TwistStampedCmd) -> bytes:
     76 bytes with frame ``base_link``.  Raises :class:`LocalProtocolError` for non-finite
     components, a stamp outside [0, 2**31 s) or a frame id containing NUL.
     """
+    t = cmd.twist
+    if _fast_encodable(cmd.stamp_ns, (cmd.frame_id,), (t.linear_flu_m_s, t.angular_flu_rad_s)):
+        sec, nanosec = divmod(cmd.stamp_ns, _NS_PER_S)
+        try:   # the struct path (see above the Odometry codec)
+            return _cdr_fast_le(sec, nanosec, (cmd.frame_id,), _TWIST_DOUBLES,
+                                (*t.linear_flu_m_s, *t.angular_flu_rad_s))
+        except UnicodeEncodeError:
+            pass   # the checks below say which
+    return _encode_twist_stamped_rosbags(cmd)
+
+
+def _encode_twist_stamped_rosbags(cmd: TwistStampedCmd) -> bytes:
+    """:func:`encode_twist_stamped` through rosbags' serialiser, with every check."""
     msg = _new(
         TWIST_STAMPED, header=_header(cmd.stamp_ns, cmd.frame_id), twist=_twist_ros(cmd.twist)
     )
     return _serialize(msg, TWIST_STAMPED)
+
+
+# --- the per-tick messages: fixed layouts after their strings --------------------------------
+#
+# nav_msgs/Odometry and geometry_msgs/TwistStamped go out every tick and are decoded every tick
+# on the loop's critical path; rosbags' generated (de)serialisers build and walk a nested
+# message object per field for them (4-6x the time of the struct paths below).  Their
+# little-endian CDR is fixed but for the frame ids: header (sec int32, nanosec uint32,
+# frame_id), [child_frame_id,] then float64s at an 8-aligned offset -- Odometry: pose
+# (position 3, orientation x y z w, covariance 36), twist (linear 3, angular 3, covariance
+# 36); TwistStamped: linear 3, angular 3.  These paths produce and accept exactly what rosbags
+# does (tests/test_ros2_codecs.py compares the two on generated messages and on fuzzed
+# bytes); anything else -- big-endian, a missing NUL, non-canonical lengths or padding, values
+# the checks refuse -- goes the rosbags way, so its errors are unchanged.
+
+_ODOM_DOUBLES = struct.Struct("<85d")
+_TWIST_DOUBLES = struct.Struct("<6d")
+_STAMP = struct.Struct("<iI")
+_U32 = struct.Struct("<I")
+
+
+def _cdr_pad(offset: int, align: int) -> int:
+    """Padding [B] before a field aligned to ``align`` at absolute ``offset`` (alignment counts
+    from the end of the 4-byte encapsulation header)."""
+    return -(offset - 4) % align
+
+
+def _cdr_string_le(out: bytearray, text: str) -> None:
+    out += bytes(_cdr_pad(len(out), 4))
+    raw = text.encode("utf-8") + b"\x00"
+    out += _U32.pack(len(raw))
+    out += raw
+
+
+def _cdr_fast_le(sec: int, nanosec: int, strings: tuple[str, ...], doubles: struct.Struct,
+                 values: Iterable[float]) -> bytes:
+    out = bytearray(CDR_HEADER_LE)
+    out += _STAMP.pack(sec, nanosec)
+    for text in strings:
+        _cdr_string_le(out, text)
+    out += bytes(_cdr_pad(len(out), 8))
+    out += doubles.pack(*values)
+    return bytes(out)
+
+
+def _cdr_fast_parse_le(raw: bytes, n_strings: int, doubles: struct.Struct
+                       ) -> tuple[int, tuple[str, ...], tuple[float, ...]] | None:
+    """(stamp [ns], strings, doubles) of a canonical little-endian message of this layout
+    with a valid stamp, NUL-free UTF-8 strings and finite values, else None."""
+    n = len(raw)
+    if n < 12 or raw[:4] != CDR_HEADER_LE:
+        return None
+    sec, nanosec = _STAMP.unpack_from(raw, 4)
+    o = 12
+    texts = []
+    for _ in range(n_strings):
+        pad = _cdr_pad(o, 4)
+        if o + pad + 4 > n or raw[o:o + pad] != bytes(pad):
+            return None
+        (k,) = _U32.unpack_from(raw, o + pad)
+        o += pad + 4
+        if k < 1 or o + k > n or raw[o + k - 1] != 0:
+            return None
+        try:
+            text = raw[o:o + k - 1].decode("utf-8")
+        except UnicodeDecodeError:
+            return None
+        if "\x00" in text:
+            return None
+        texts.append(text)
+        o += k
+    pad = _cdr_pad(o, 8)
+    if raw[o:o + pad] != bytes(pad) or o + pad + doubles.size != n:
+        return None
+    d = doubles.unpack_from(raw, o + pad)
+    if sec < 0 or nanosec >= _NS_PER_S or not all(map(math.isfinite, d)):
+        return None
+    return sec * _NS_PER_S + nanosec, tuple(texts), d
+
+
+def _fast_encodable(stamp_ns: object, strings: tuple[object, ...],
+                    vectors: tuple[Iterable[float], ...]) -> bool:
+    """The checks of the rosbags path pass (so the struct path may encode)."""
+    return (all(all(map(math.isfinite, v)) for v in vectors)
+            and isinstance(stamp_ns, int) and not isinstance(stamp_ns, bool)
+            and 0 <= stamp_ns <= _MAX_STAMP_NS
+            and all(isinstance(t, str) and "\x00" not in t for t in strings))
+
+
+def _decode_odometry_fast(raw: bytes) -> OdometryMsg | None:
+    """The canonical little-endian message, or None (then the rosbags path decides)."""
+    got = _cdr_fast_parse_le(raw, 2, _ODOM_DOUBLES)
+    if got is None:
+        return None
+    stamp_ns, (frame_id, child_frame_id), d = got
+    return OdometryMsg(stamp_ns=stamp_ns, frame_id=frame_id, child_frame_id=child_frame_id,
+                       position_enu_m=(d[0], d[1], d[2]),
+                       orientation_enu_flu_wxyz=(d[6], d[3], d[4], d[5]),
+                       linear_flu_m_s=(d[43], d[44], d[45]),
+                       angular_flu_rad_s=(d[46], d[47], d[48]),
+                       pose_covariance=d[7:43], twist_covariance=d[49:85])
 
 
 def encode_odometry(odom: OdometryMsg) -> bytes:
@@ -329,6 +443,25 @@ def encode_odometry(odom: OdometryMsg) -> bytes:
     724 bytes with frames ``odom``/``base_link``.  Raises :class:`LocalProtocolError` for any
     non-finite value (covariances included), a bad stamp or a frame id containing NUL.
     """
+    if _fast_encodable(odom.stamp_ns, (odom.frame_id, odom.child_frame_id),
+                       (odom.position_enu_m, odom.orientation_enu_flu_wxyz,
+                        odom.pose_covariance, odom.twist_covariance, odom.linear_flu_m_s,
+                        odom.angular_flu_rad_s)):
+        sec, nanosec = divmod(odom.stamp_ns, _NS_PER_S)
+        qw, qx, qy, qz = odom.orientation_enu_flu_wxyz
+        try:
+            return _cdr_fast_le(sec, nanosec, (odom.frame_id, odom.child_frame_id),
+                                _ODOM_DOUBLES,
+                                (*odom.position_enu_m, qx, qy, qz, qw, *odom.pose_covariance,
+                                 *odom.linear_flu_m_s, *odom.angular_flu_rad_s,
+                                 *odom.twist_covariance))
+        except UnicodeEncodeError:
+            pass   # the checks below say which
+    return _encode_odometry_rosbags(odom)
+
+
+def _encode_odometry_rosbags(odom: OdometryMsg) -> bytes:
+    """:func:`encode_odometry` through rosbags' serialiser, with every check."""
     _check_finite_local(odom.position_enu_m, "position")
     _check_finite_local(odom.orientation_enu_flu_wxyz, "orientation")
     _check_finite_local(odom.pose_covariance, "pose covariance")
@@ -465,7 +598,19 @@ def decode_twist_stamped(data: bytes | bytearray | memoryview, key: str = "") ->
     Raises :class:`RemoteProtocolError` (with ``key``) for a bad header, truncated or
     malformed CDR, trailing bytes, a bad stamp or a non-finite component.
     """
-    msg = cast("jazzy.geometry_msgs__msg__TwistStamped", _decode(data, TWIST_STAMPED, key))
+    raw = bytes(data)
+    got = _cdr_fast_parse_le(raw, 1, _TWIST_DOUBLES)   # the struct path (see Odometry's)
+    if got is not None:
+        stamp_ns, (frame_id,), d = got
+        return TwistStampedCmd(stamp_ns=stamp_ns, frame_id=frame_id,
+                               twist=TwistCmd(linear_flu_m_s=(d[0], d[1], d[2]),
+                                              angular_flu_rad_s=(d[3], d[4], d[5])))
+    return _decode_twist_stamped_rosbags(raw, key)
+
+
+def _decode_twist_stamped_rosbags(raw: bytes, key: str) -> TwistStampedCmd:
+    """:func:`decode_twist_stamped` through rosbags' deserialiser, with every check."""
+    msg = cast("jazzy.geometry_msgs__msg__TwistStamped", _decode(raw, TWIST_STAMPED, key))
     stamp_ns = _stamp_ns(msg.header, key)
     return TwistStampedCmd(
         stamp_ns=stamp_ns, frame_id=msg.header.frame_id, twist=_twist_ours(msg.twist, key)
@@ -478,7 +623,16 @@ def decode_odometry(data: bytes | bytearray | memoryview, key: str = "") -> Odom
     Raises :class:`RemoteProtocolError` (with ``key``) for a bad header, truncated or
     malformed CDR, trailing bytes, a bad stamp or any non-finite value (covariances included).
     """
-    msg = cast("jazzy.nav_msgs__msg__Odometry", _decode(data, ODOMETRY, key))
+    raw = bytes(data)
+    fast = _decode_odometry_fast(raw)
+    if fast is not None:
+        return fast
+    return _decode_odometry_rosbags(raw, key)
+
+
+def _decode_odometry_rosbags(raw: bytes, key: str) -> OdometryMsg:
+    """:func:`decode_odometry` through rosbags' deserialiser, with every check."""
+    msg = cast("jazzy.nav_msgs__msg__Odometry", _decode(raw, ODOMETRY, key))
     stamp_ns = _stamp_ns(msg.header, key)
     _check_string_remote(msg.child_frame_id, "child_frame_id", key)
     p = msg.pose.pose.position

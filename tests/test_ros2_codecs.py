@@ -8,6 +8,7 @@ counting the NUL, the bytes, the NUL); the byte lengths and RIHS01 hashes record
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 import subprocess
@@ -741,3 +742,81 @@ def test_importing_the_wire_layer_pulls_in_no_zenoh_and_builds_nothing() -> None
         "assert protocols.ros2.typestore.cache_info().currsize == 0\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parents[1])
+
+
+# --- the struct paths of the per-tick messages ≡ rosbags ------------------------------------
+
+_FRAME_IDS = st.text(alphabet=st.characters(blacklist_categories=("Cs",)), max_size=12)
+_FINITE = st.floats(allow_nan=False, allow_infinity=False, width=64)
+_STAMPS = st.integers(min_value=0, max_value=(2**31) * 10**9 - 1)
+
+
+@settings(max_examples=300, deadline=None)
+@given(stamp=_STAMPS, frame=_FRAME_IDS, child=_FRAME_IDS,
+       v=st.lists(_FINITE, min_size=85, max_size=85))
+def test_odometry_struct_path_is_rosbags_byte_for_byte(stamp: int, frame: str, child: str,
+                                                       v: list[float]) -> None:
+    """encode_odometry's struct path gives rosbags' bytes, and both decoders give the message
+    back (frame ids of any length: the string padding; NUL frame ids take the checked path)."""
+    msg = ros2.OdometryMsg(stamp_ns=stamp, frame_id=frame, child_frame_id=child,
+                           position_enu_m=v[0:3], orientation_enu_flu_wxyz=v[3:7],
+                           linear_flu_m_s=v[7:10], angular_flu_rad_s=v[10:13],
+                           pose_covariance=v[13:49], twist_covariance=v[49:85])
+    if "\x00" in frame or "\x00" in child:
+        with pytest.raises(LocalProtocolError):
+            ros2.encode_odometry(msg)
+        return
+    raw = ros2.encode_odometry(msg)
+    assert raw == ros2._encode_odometry_rosbags(msg)
+    assert ros2._decode_odometry_fast(raw) == msg
+    assert ros2._decode_odometry_rosbags(raw, "k") == msg == ros2.decode_odometry(raw)
+
+
+@settings(max_examples=300, deadline=None)
+@given(stamp=_STAMPS, frame=_FRAME_IDS, v=st.lists(_FINITE, min_size=6, max_size=6))
+def test_twist_stamped_struct_path_is_rosbags_byte_for_byte(stamp: int, frame: str,
+                                                            v: list[float]) -> None:
+    cmd = ros2.TwistStampedCmd(stamp_ns=stamp, frame_id=frame,
+                               twist=ros2.TwistCmd(linear_flu_m_s=v[0:3],
+                                                   angular_flu_rad_s=v[3:6]))
+    if "\x00" in frame:
+        with pytest.raises(LocalProtocolError):
+            ros2.encode_twist_stamped(cmd)
+        return
+    raw = ros2.encode_twist_stamped(cmd)
+    assert raw == ros2._encode_twist_stamped_rosbags(cmd)
+    assert ros2._decode_twist_stamped_rosbags(raw, "k") == cmd == ros2.decode_twist_stamped(raw)
+
+
+def _outcome(fn: Callable[[], Any]) -> Any:
+    try:
+        return fn()
+    except RemoteProtocolError as e:
+        return ("refused", e.reason)
+
+
+@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_struct_decoders_accept_nothing_rosbags_would_not(data: Any) -> None:
+    """Mutated, truncated and extended encodings: what the struct path accepts, the rosbags
+    path accepts with the same value; everything else gets rosbags' own verdict (so the error
+    a peer sees is unchanged)."""
+    odom = ros2.OdometryMsg(stamp_ns=12_345_678_901, position_enu_m=(1.0, -2.0, 0.0),
+                            frame_id=data.draw(_FRAME_IDS.filter(lambda s: "\x00" not in s)))
+    cmd = ros2.TwistStampedCmd(stamp_ns=5, twist=ros2.TwistCmd.planar(0.5, -0.1))
+    for raw, fast, slow, full in (
+            (ros2.encode_odometry(odom), ros2._decode_odometry_fast,
+             ros2._decode_odometry_rosbags, ros2.decode_odometry),
+            (ros2.encode_twist_stamped(cmd),
+             lambda b: ros2._cdr_fast_parse_le(b, 1, ros2._TWIST_DOUBLES),
+             ros2._decode_twist_stamped_rosbags, ros2.decode_twist_stamped)):
+        b = bytearray(raw)
+        for _ in range(data.draw(st.integers(0, 4))):
+            b[data.draw(st.integers(0, len(b) - 1))] = data.draw(st.integers(0, 255))
+        cut = data.draw(st.integers(0, 8))
+        b = b[:len(b) - cut] + bytes(data.draw(st.integers(0, 8)) if cut == 0 else 0)
+        bad = bytes(b)
+        got_slow = _outcome(functools.partial(slow, bad, "k"))
+        if fast(bad) is not None:
+            assert not isinstance(got_slow, tuple)
+        assert _outcome(functools.partial(full, bad, "k")) == got_slow
