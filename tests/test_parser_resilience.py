@@ -325,3 +325,33 @@ def test_companion_tcp_link_holds_a_bounded_buffer_against_endless_garbage():
         srv.close()
     assert peak <= BOUND
     assert "ATTITUDE" in got
+
+
+def test_receive_datagram_is_receive_frames_then_reset():
+    """The datagram shortcut (one whole good frame, nothing buffered) gives the events and
+    counts of the full path, whatever came before: intact, damaged, truncated, two frames in
+    one datagram, unknown ids, junk (seeded; ``SKYLEASH_SEED`` replays others)."""
+    seed = _seed(11)
+    print(f"seed {seed}")
+    rng = random.Random(seed)
+    enc = Codec(1, 1)
+    kinds = ("intact", "bitflip", "truncated", "junk", "pair", "unknown")
+    pairs = [(Codec(), Codec()),   # and one decoding only HEARTBEAT: ATTITUDE is NOT_DECODED
+             (Codec(decode_only=frozenset({0})), Codec(decode_only=frozenset({0})))]
+    for i in range(4000):
+        raw = attitude(enc, i)
+        kind = rng.choice(kinds)
+        if kind == "pair":
+            raw += attitude(enc, i)
+        elif kind == "unknown":
+            raw = bytes([0xFD, 4, 0, 0, 1, 1, 1, 0xFF, 0xFF, 0x00]) + bytes(6)
+        elif kind != "intact":
+            raw = damage(raw, kind, rng)
+        for fast, full in pairs:
+            a = fast.receive_datagram(raw)
+            b = full.receive_frames(raw) + full.reset()
+            assert [(type(e).__name__, e.raw, getattr(e, "reason", None)) for e in a] == \
+                   [(type(e).__name__, e.raw, getattr(e, "reason", None)) for e in b], (i, kind)
+    for fast, full in pairs:
+        assert fast.stats == full.stats
+    assert pairs[0][0].stats.messages > 1000 and pairs[1][0].stats.not_decoded > 1000

@@ -419,6 +419,21 @@ class Codec:
         (corrupt regions and unknown-id frames). A partial frame is kept for next time."""
         return self._counted(self._scanner.feed(data))
 
+    def receive_datagram(self, data: bytes | bytearray) -> list[Event]:
+        """One whole datagram: exactly :meth:`receive_frames` then :meth:`reset`, with a
+        shortcut for the usual case -- nothing buffered and the datagram one whole frame that
+        classifies as a :class:`Frame` (or a good frame not decoded): then that one event,
+        without the scanner (whose output for such a datagram is that event alone; the
+        parser tests and the fuzzer run both ways)."""
+        if not self._scanner.buffered and len(data) > 0 and data[0] in _MAGICS:
+            hdr = peek_header(data, 0)
+            if hdr is not None and hdr.frame_len == len(data):
+                ev = self._classifier.classify(bytes(data), hdr)
+                if isinstance(ev, Frame) or ev.reason is BadReason.NOT_DECODED:
+                    self.stats.count(ev)
+                    return [ev]
+        return self.receive_frames(data) + self.reset()
+
     def reset(self) -> list[Event]:
         """End of a datagram (or of the stream): settle what is buffered and start afresh.
 

@@ -334,6 +334,13 @@ def fuzz_mavlink(r: _Reader) -> None:
     ev_whole = whole.receive_frames(data) + whole.reset()
     if b"".join(e.raw for e in ev_whole) != data:
         raise Finding("codec: events do not account for every byte")
+    dgram = Codec()
+    ev_dgram = [e for p in _pieces(data, cuts) for e in dgram.receive_datagram(p)]
+    per_piece = Codec()
+    ev_piece = [e for p in _pieces(data, cuts) for e in per_piece.receive_frames(p)
+                + per_piece.reset()]
+    if _summary(ev_dgram) != _summary(ev_piece) or dgram.stats != per_piece.stats:
+        raise Finding("codec: receive_datagram differs from receive_frames + reset")
     split = Codec()
     ev_split = [e for p in _pieces(data, cuts) for e in split.receive_frames(p)] + split.reset()
     if _summary(ev_split) != _summary(ev_whole):
