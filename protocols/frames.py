@@ -36,6 +36,15 @@ _Q_NED_ENU = np.array([0.0, _HALF_SQRT2, _HALF_SQRT2, 0.0])
 _Q_FLU_FRD = np.array([0.0, 1.0, 0.0, 0.0])
 
 
+# The axis maps as an index and a sign (one gather and one multiply: the same values as
+# stacking the negated components, a few times faster on the small vectors of a tick).
+_SWAP_XY = np.array([1, 0, 2])
+_FLIP_Z = np.array([1.0, 1.0, -1.0])
+_FLIP_YZ = np.array([1.0, -1.0, -1.0])
+for _a in (_SWAP_XY, _FLIP_Z, _FLIP_YZ):
+    _a.setflags(write=False)
+
+
 def _vec3(v: ArrayLike, name: str) -> FloatArray:
     arr = np.asarray(v, dtype=np.float64)
     if arr.ndim == 0 or arr.shape[-1] != 3:
@@ -65,7 +74,8 @@ def enu_to_ned(v_enu: ArrayLike) -> FloatArray:
         ``(north, east, down) = (y_enu, x_enu, -z_enu)``.
     """
     v = _vec3(v_enu, "v_enu")
-    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+    out: FloatArray = v[..., _SWAP_XY] * _FLIP_Z
+    return out
 
 
 def ned_to_enu(v_ned: ArrayLike) -> FloatArray:
@@ -83,7 +93,8 @@ def ned_to_enu(v_ned: ArrayLike) -> FloatArray:
         ``(east, north, up) = (y_ned, x_ned, -z_ned)``.
     """
     v = _vec3(v_ned, "v_ned")
-    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+    out: FloatArray = v[..., _SWAP_XY] * _FLIP_Z
+    return out
 
 
 def flu_to_frd(v_flu: ArrayLike) -> FloatArray:
@@ -102,7 +113,8 @@ def flu_to_frd(v_flu: ArrayLike) -> FloatArray:
         positive) by the sign change of z.
     """
     v = _vec3(v_flu, "v_flu")
-    return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
+    out: FloatArray = v * _FLIP_YZ
+    return out
 
 
 def frd_to_flu(v_frd: ArrayLike) -> FloatArray:
@@ -119,7 +131,8 @@ def frd_to_flu(v_frd: ArrayLike) -> FloatArray:
         The same vector in FLU (x forward, y left, z up): ``(x, -y, -z)``.
     """
     v = _vec3(v_frd, "v_frd")
-    return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
+    out: FloatArray = v * _FLIP_YZ
+    return out
 
 
 @overload

@@ -87,7 +87,9 @@ def reset(pos_m: F64, vel_m_s: F64) -> F64:
 def step(state: F64, force_n: F64, desired_vel_m_s: F64, d: AdmittanceDesign) -> F64:
     """Advance ``state`` ``(batch, 2, 3)`` one period with the force on the follower
     ``(batch, 2)`` [N] and the desired velocity ``(batch, 2)`` [m/s] held (eqs. 40–41)."""
-    u = np.stack([force_n, desired_vel_m_s], axis=2)           # (b, 2 axes, 2 inputs)
+    u = np.empty((*force_n.shape, 2))                          # (b, 2 axes, 2 inputs)
+    u[:, :, 0] = force_n
+    u[:, :, 1] = desired_vel_m_s
     phi = d.phi[:, None]                                        # same for both axes
     gamma = d.gamma[:, None]
     out: F64 = ((phi * state[:, :, None, :]).sum(axis=3)

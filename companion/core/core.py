@@ -195,8 +195,10 @@ def _follower_kinematics(inp: CoreInputs, role: Roles) -> tuple[F64, F64]:
     quad_follows = (role == ROVER_LEADS)[:, None]
     rover_pos = np.zeros_like(inp.quad.pos_m)
     rover_pos[:, :2] = inp.rover.pos_m
-    heading = np.stack([np.cos(inp.rover.yaw_rad), np.sin(inp.rover.yaw_rad)], axis=1)
-    rover_vel = inp.rover.speed_m_s[:, None] * heading
+    speed = inp.rover.speed_m_s
+    rover_vel = np.empty((speed.shape[0], 2))
+    rover_vel[:, 0] = speed * np.cos(inp.rover.yaw_rad)
+    rover_vel[:, 1] = speed * np.sin(inp.rover.yaw_rad)
     pos = np.where(quad_follows, inp.quad.pos_m, rover_pos)
     vel = np.where(quad_follows, inp.quad.vel_m_s[:, :2], rover_vel)
     return pos, vel

@@ -94,7 +94,7 @@ def position_geometric(force_on_follower_n: F64, follower_pos_m: F64, tp: Tether
                        slack_force_n: float) -> F64:
     """The leader's attachment point from the taut tether's direction and stretched length,
     ``(batch, 3)`` [m]; the follower's own position where |F| < ``slack_force_n``."""
-    mag = np.linalg.norm(force_on_follower_n, axis=1)
+    mag = np.sqrt(np.add.reduce(force_on_follower_n * force_on_follower_n, axis=1))  # = norm
     taut = mag >= max(slack_force_n, 1e-12)
     unit = np.divide(force_on_follower_n, mag[:, None], out=np.zeros_like(force_on_follower_n),
                      where=taut[:, None])
@@ -103,8 +103,17 @@ def position_geometric(force_on_follower_n: F64, follower_pos_m: F64, tp: Tether
     return out
 
 
+@functools.lru_cache(maxsize=16)
 def _transition(dt_s: float) -> F64:
-    return np.array([[1.0, dt_s], [0.0, 1.0]])
+    f = np.array([[1.0, dt_s], [0.0, 1.0]])
+    f.setflags(write=False)
+    return f
+
+
+_EYE2 = np.eye(2)[None]
+_H = np.array([1.0, 0.0])[None, None, :]
+_EYE2.setflags(write=False)
+_H.setflags(write=False)
 
 
 @functools.lru_cache(maxsize=16)
@@ -162,7 +171,7 @@ def step(state: EstimatorState, pos_meas_m: F64, ep: EstimatorParams,
     k = p[:, :, 0] / s[:, None]                                         # (b, 2)
     innov = pos_meas_m - x[:, :, 0]                                     # (b, 2 axes)
     x = x + k[:, None, :] * innov[:, :, None]
-    i_kh = np.eye(2)[None] - k[:, :, None] * np.array([1.0, 0.0])[None, None, :]
+    i_kh = _EYE2 - k[:, :, None] * _H
     # Joseph form, as filterpy's update uses: (I − KH) P (I − KH)ᵀ + K R Kᵀ
     p = np.einsum("bij,bjk,blk->bil", i_kh, p, i_kh) + r * k[:, :, None] * k[:, None, :]
     return EstimatorState(lowpass=state.lowpass, kf_x=x, kf_p=p), x[:, :, 0], x[:, :, 1]

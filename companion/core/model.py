@@ -104,6 +104,8 @@ def thrust_direction(phi: F64, theta: F64, psi: F64) -> F64:
     cf, sf = np.cos(phi), np.sin(phi)
     ct, st = np.cos(theta), np.sin(theta)
     cp, sp = np.cos(psi), np.sin(psi)
-    return np.stack([cf * st * cp + sf * sp,    # eq. 4
-                     cf * st * sp - sf * cp,    # eq. 5, corrected (reading notes)
-                     cf * ct], axis=-1)         # eq. 6
+    out = np.empty((*np.shape(cf), 3))   # filled in place: np.stack costs more than the maths
+    out[..., 0] = cf * st * cp + sf * sp     # eq. 4
+    out[..., 1] = cf * st * sp - sf * cp     # eq. 5, corrected (reading notes)
+    out[..., 2] = cf * ct                    # eq. 6
+    return out

@@ -41,6 +41,7 @@ def twist_from_planar_velocity(vel_enu_m_s: F64, heading_rad: F64, p: RoverParam
     else:
         sign = np.ones_like(err)
     moving = speed > min_speed_m_s
-    v_cmd = np.where(moving, sign * speed * np.cos(err), 0.0)
-    w_cmd = np.where(moving, vec(p.heading_gain_1_s) * err, 0.0)
-    return np.stack([v_cmd, w_cmd], axis=1)
+    out = np.empty((speed.shape[0], 2))
+    out[:, 0] = np.where(moving, sign * speed * np.cos(err), 0.0)
+    out[:, 1] = np.where(moving, vec(p.heading_gain_1_s) * err, 0.0)
+    return out

@@ -26,6 +26,7 @@ should set the corresponding ignore bit before decoding.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -148,6 +149,7 @@ class UsedFields:
         return any(self.acceleration)
 
 
+@functools.lru_cache(maxsize=64)
 def type_mask(
     *,
     position: bool = False,
@@ -237,6 +239,17 @@ def accepted_fields(autopilot: AutopilotName, type_mask: int, frame: int) -> Use
 
 # --- encoder --------------------------------------------------------------------------
 
+
+@functools.lru_cache(maxsize=256)
+def _refusal(autopilot: AutopilotName, mask: int, frame: int) -> str | None:
+    """Why ``autopilot`` would refuse a target with this mask and frame, or None (a pure
+    function of the three: computed once per combination, not per setpoint)."""
+    try:
+        accepted_fields(autopilot, mask, frame)
+    except RemoteProtocolError as exc:
+        return exc.reason
+    return None
+
 Vec3 = tuple[float, float, float]
 
 
@@ -310,10 +323,9 @@ def position_target_local_ned(
         yaw_rate=yaw_rate is not None,
     )
     if autopilot is not None:
-        try:
-            accepted_fields(autopilot, mask, frame)
-        except RemoteProtocolError as exc:
-            raise LocalProtocolError(f"{autopilot} would refuse this target: {exc.reason}") from exc
+        why = _refusal(autopilot, mask, int(frame))
+        if why is not None:
+            raise LocalProtocolError(f"{autopilot} would refuse this target: {why}")
     zero: Vec3 = (0.0, 0.0, 0.0)
     x, y, z = pos or zero
     vx, vy, vz = vel or zero
