@@ -237,7 +237,7 @@ class MavlinkLink:
 
     def _datagram_events(self, data: bytes) -> list[Event]:
         """One whole datagram: the codec is reset at its end (reliability.md §0.6)."""
-        return self.codec.receive_frames(data) + list(self.codec.reset())
+        return self.codec.receive_datagram(data)
 
     def _take(self, events: list[Event], now: float) -> int:
         """Hand decoded frames on, record the undecoded good ones; the count decoded."""
@@ -252,8 +252,11 @@ class MavlinkLink:
 
     # -- receive ----------------------------------------------------------------------------
 
-    def poll(self, now: float) -> int:
-        """Drain the socket without blocking; returns the number of messages decoded."""
+    def poll(self, now: float, *, until_attitude: bool = False) -> int:
+        """Drain the socket without blocking; returns the number of messages decoded.
+        ``until_attitude``: stop after the datagram (or TCP read) that brought a new ATTITUDE
+        -- in lockstep the SITL ends a tick's control burst with it and streams the rest
+        after, so the tick can start before the rest is decoded (the next poll takes it)."""
         if self.url.kind == "tcp" and self._sock is None:
             if now >= self._tcp_retry_s:
                 self._tcp_connect(now)
@@ -262,6 +265,7 @@ class MavlinkLink:
         if s is None:
             return 0
         n = 0
+        att = self.cache.attitude
         for _ in range(512):
             try:
                 if self.url.kind == "tcp":
@@ -282,6 +286,8 @@ class MavlinkLink:
                     self._tcp_drop(str(e))
                 break
             n += self._take(frames, now)
+            if until_attitude and self.cache.attitude is not att:
+                break
         self.rx += n
         return n
 
@@ -422,8 +428,14 @@ class MavlinkLink:
         autopilot's velocity feed-forward, as in the in-process loop (PX4 and ArduPilot both
         take a position + velocity target; the quad follower's velocity is zero unless the core
         sets ``quad_velocity_feedforward``)."""
-        ap = self.autopilot
         pos, vel, yaw = enu_setpoint_to_ned(sp_enu, origin_enu_m)
+        self.send_setpoint_ned(pos, vel, yaw, now)
+
+    def send_setpoint_ned(self, pos: tuple[float, float, float],
+                          vel: tuple[float, float, float], yaw: float, now: float) -> None:
+        """:meth:`send_setpoint` from the target already in the autopilot's local NED
+        (position [m] about its origin, velocity [m/s], yaw [rad])."""
+        ap = self.autopilot
         msg = setpoints.position_target_local_ned(
             self.time_boot_ms(now), pos, vel, yaw, target_system=self.target_system,
             target_component=1, autopilot=ap)

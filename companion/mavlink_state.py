@@ -223,11 +223,16 @@ def quad_telemetry(att: Attitude, pos: LocalPosition, thrust_norm: float,
     rover's odometry [m].
     """
     phi, theta, psi = attitude.euler_ned_frd_to_enu_flu(*att.rpy_ned_frd_rad)
-    rates_flu = frames.frd_to_flu(np.asarray(att.rates_frd_rad_s))
-    pos_enu = frames.ned_to_enu(np.asarray(pos.pos_ned_m)) + np.asarray(origin_enu_m)
-    vel_enu = frames.ned_to_enu(np.asarray(pos.vel_ned_m_s))
-    return QuadTelemetry(att_rad=np.array([[phi, theta, psi]]), rates_rad_s=rates_flu[None],
-                         pos_m=pos_enu[None], vel_m_s=vel_enu[None],
+    # the axis maps of protocols.frames on plain floats (one array each, not four numpy
+    # calls): FRD (p, q, r) -> FLU (p, -q, -r); NED (n, e, d) -> ENU (e, n, -d)
+    p, q, r = att.rates_frd_rad_s
+    n, e, d = pos.pos_ned_m
+    vn, ve, vd = pos.vel_ned_m_s
+    ox, oy, oz = origin_enu_m
+    return QuadTelemetry(att_rad=np.array([[phi, theta, psi]]),
+                         rates_rad_s=np.array([[p, -q, -r]], dtype=float),
+                         pos_m=np.array([[e + ox, n + oy, -d + oz]], dtype=float),
+                         vel_m_s=np.array([[ve, vn, -vd]], dtype=float),
                          thrust_norm=np.array([float(thrust_norm)]))
 
 
@@ -235,12 +240,10 @@ def enu_setpoint_to_ned(sp_enu: Any, origin_enu_m: tuple[float, float, float] = 
                         ) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
     """A core setpoint row ``(7,)`` [x y z vx vy vz yaw] ENU → (position NED relative to the
     autopilot's local origin, velocity NED, yaw NED) for SET_POSITION_TARGET_LOCAL_NED."""
-    row = np.asarray(sp_enu, dtype=float).reshape(7)
-    p = frames.enu_to_ned(row[0:3] - np.asarray(origin_enu_m))
-    v = frames.enu_to_ned(row[3:6])
-    yaw = frames.yaw_enu_to_ned(float(row[6]))
-    return ((float(p[0]), float(p[1]), float(p[2])), (float(v[0]), float(v[1]), float(v[2])),
-            float(yaw))
+    x, y, z, vx, vy, vz, yaw_enu = np.asarray(sp_enu, dtype=float).reshape(7).tolist()
+    ox, oy, oz = origin_enu_m
+    # ENU -> NED (frames.enu_to_ned): (north, east, down) = (y, x, -z), on plain floats
+    return ((y - oy, x - ox, -(z - oz)), (vy, vx, -vz), float(frames.yaw_enu_to_ned(yaw_enu)))
 
 
 __all__ = ["Attitude", "Heartbeat", "LocalPosition", "TelemetryCache", "enu_setpoint_to_ned",

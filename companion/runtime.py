@@ -178,13 +178,22 @@ class Runtime:
 
     def _enu_pose(self) -> np.ndarray | None:
         """The quad's current [x y z yaw] ENU (scenario frame), or None."""
+        p = self._enu_position()
+        if p is None:
+            return None
+        assert self.mav.cache.attitude is not None
+        yaw = frames.yaw_ned_to_enu(self.mav.cache.attitude.rpy_ned_frd_rad[2])
+        return np.array([p[0], p[1], p[2], yaw])
+
+    def _enu_position(self) -> tuple[float, float, float] | None:
+        """The quad's current position ENU (scenario frame) [m], or None (plain floats: NED
+        (n, e, d) is ENU (e, n, -d), plus the origin)."""
         c = self.mav.cache
         if c.local_position is None or c.attitude is None:
             return None
-        p = frames.ned_to_enu(np.asarray(c.local_position.pos_ned_m)) + np.asarray(
-            self.cfg.origin_enu_m)
-        yaw = frames.yaw_ned_to_enu(c.attitude.rpy_ned_frd_rad[2])
-        return np.array([p[0], p[1], p[2], yaw])
+        n, e, d = c.local_position.pos_ned_m
+        ox, oy, oz = self.cfg.origin_enu_m
+        return (float(e) + ox, float(n) + oy, -float(d) + oz)
 
     def observe(self, now: float) -> sv.Observation:
         c = self.mav.cache
@@ -235,15 +244,14 @@ class Runtime:
         ``tether_fault_s`` of vehicle time trips it; it clears as soon as both are back."""
         c = self.sup.config
         why = None
-        pose = self._enu_pose()
-        if pose is not None and odom is not None:
-            rover = np.asarray(odom.pos_m, float).reshape(-1)
-            span = math.dist((float(pose[0]), float(pose[1]), float(pose[2])),
-                             (float(rover[0]), float(rover[1]), 0.0))
+        pos = self._enu_position()
+        if pos is not None and odom is not None:
+            rx, ry = np.asarray(odom.pos_m, float).reshape(-1)[:2].tolist()
+            span = math.dist(pos, (rx, ry, 0.0))
             if span > c.max_tether_span_m:
                 why = f"tether span {span:.2f} m > {c.max_tether_span_m:g} m"
         if why is None and self._last_out is not None and self.sup.state is sv.State.ACTIVE:
-            f = float(np.linalg.norm(self._last_out.force_on_quad_n[0]))
+            f = math.hypot(*self._last_out.force_on_quad_n[0].tolist())
             if f > c.max_tether_force_n:
                 why = f"tether force {f:.1f} N > {c.max_tether_force_n:g} N"
         if why is None:
@@ -371,10 +379,12 @@ class Runtime:
             out = self.core.step(inp, self.vehicle_time(now))
             t1 = time.perf_counter()
             self._last_out = out
-            self._send_quad(out.quad_setpoint[0], now)
+            # the rover's command first: Zenoh is the slower path, and in lockstep the SITL
+            # takes the tick's answer in once the setpoint and (for a follower) this are in
             if d.rover is sv.RoverOut.CORE and bool(out.rover_cmd_active[0]):
                 self._publish_rover(float(out.rover_cmd[0, 0]), float(out.rover_cmd[0, 1]),
                                     zero=False)
+            self._send_quad(out.quad_setpoint[0], now)
             self.stats.compute_s.append(t1 - t0)
             self.stats.output_s.append(time.perf_counter() - t0)
             self.stats.core_ticks += 1
@@ -399,7 +409,7 @@ class Runtime:
         rover_ned = None
         odom = self.rover.odom
         if odom is not None:
-            rx, ry = (float(v) for v in np.asarray(odom.odom.pos_m, float).reshape(-1)[:2])
+            rx, ry = odom.odom.pos_m.reshape(-1)[:2].tolist()
             rover_ned = (ry - origin[1], rx - origin[0], origin[2])
         r: gate.Refusal | None
         if sp.shape != (7,):
@@ -411,7 +421,7 @@ class Runtime:
                                   rover_ned_m=rover_ned)
         if r is None:
             self._accepted_sp = sp.copy()
-            self.mav.send_setpoint(sp, now, origin)
+            self.mav.send_setpoint_ned(pos, vel, yaw, now)
             return
         if self._accepted_sp is not None:
             hold: np.ndarray | None = self._accepted_sp.copy()
@@ -542,7 +552,7 @@ class Runtime:
                 else:
                     time.sleep(timeout)
                 now = self.clock()
-                self.mav.poll(now)
+                self.mav.poll(now, until_attitude=self.cfg.lockstep)
                 self.rover.poll(now)
                 att = self.mav.cache.attitude
                 new = att is not None and att.time_boot_ms != self._answered_ms

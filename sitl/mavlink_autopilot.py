@@ -318,6 +318,8 @@ class MavlinkAutopilot:
         self._truth: TruthSample | None = None
         self._last_text: dict[str, float] = {}
         self._ping_seq = 0
+        self._rest_carry: list[Any] = []
+        """What :meth:`tick_control` built that is not control, for :meth:`tick_rest`."""
         self._builders: dict[str, Callable[[Snapshot], list[Any]]] = {
             "HEARTBEAT": lambda s: [self.heartbeat()],
             "ATTITUDE": self._attitude, "ATTITUDE_QUATERNION": self._attitude_quaternion,
@@ -366,14 +368,41 @@ class MavlinkAutopilot:
         """:meth:`tick` with the burst in two: what a controller reads every tick
         (:data:`CONTROL_STREAMS`, ATTITUDE last — the lockstep trigger), then the rest (GPS,
         quaternion, odometry, HUD, battery, truth), which the serve loop sends after the
-        rover's odometry so that it overlaps the client's compute."""
+        rover's odometry so that it overlaps the client's compute. The same as
+        :meth:`tick_control` then :meth:`tick_rest`, which the serve loop calls apart so that
+        the rest is built after the control part is on the wire."""
+        res, control = self.tick_control(now)
+        return res, control, self.tick_rest(now)
+
+    def tick_control(self, now: float) -> tuple[TickResult, list[Any]]:
+        """The flight-mode rules for the tick and its control part (see :meth:`tick_split`);
+        call :meth:`tick_rest` with the same ``now`` next."""
         res = self.modes.tick(now, self.tick_dt_s, self._vs())
         out: list[Any] = [self.statustext(sev, text) for sev, text in res.notices]
         for _sev, text in res.notices:
             log.info("t=%.2f %s", now, text)
+        out += self._due(now, control=True)
+        # the lockstep contract: the control part ends with the tick's ATTITUDE, so a client
+        # that answers on a new ATTITUDE time_boot_ms has every control message of the tick
+        # already (UDP on loopback and TCP keep the order)
+        control = [m for m in out if m.get_type() in CONTROL_STREAMS and
+                   m.get_type() != "ATTITUDE"] + [m for m in out if m.get_type() == "ATTITUDE"]
+        self._rest_carry = [m for m in out if m.get_type() not in CONTROL_STREAMS]
+        return res, control
+
+    def tick_rest(self, now: float) -> list[Any]:
+        """The tick's other streams due (after :meth:`tick_control`)."""
+        rest, self._rest_carry = self._rest_carry, []
+        return rest + [m for m in self._due(now, control=False)
+                       if m.get_type() not in CONTROL_STREAMS]
+
+    def _due(self, now: float, *, control: bool) -> list[Any]:
+        """The messages of the streams due at ``now`` whose name is (``control``) or is not
+        in :data:`CONTROL_STREAMS`, sensor faults applied."""
         assert self._snap is not None
+        out: list[Any] = []
         for name, hz in self.streams_hz.items():
-            if hz <= 0:
+            if hz <= 0 or (name in CONTROL_STREAMS) is not control:
                 continue
             period = 1.0 / hz
             due = self._next_due.get(name, now)
@@ -382,13 +411,7 @@ class MavlinkAutopilot:
                 self._next_due[name] = due + period if due + period > now else now + period
         if self.telemetry_faults is not None:   # sensor faults on the wire (sitl/faults.py)
             out = self.telemetry_faults.apply(now, out)
-        # the lockstep contract: the control part ends with the tick's ATTITUDE, so a client
-        # that answers on a new ATTITUDE time_boot_ms has every control message of the tick
-        # already (UDP on loopback and TCP keep the order)
-        control = [m for m in out if m.get_type() in CONTROL_STREAMS and
-                   m.get_type() != "ATTITUDE"] + [m for m in out if m.get_type() == "ATTITUDE"]
-        rest = [m for m in out if m.get_type() not in CONTROL_STREAMS]
-        return res, control, rest
+        return out
 
     # -- receiving ----------------------------------------------------------------------
 

@@ -18,9 +18,12 @@ decoded per datagram (the codec is reset at each datagram boundary, reliability 
 Clocks:
 
 - **real time** (``--realtime [--speedup K]``): a tick every ``tick_dt / K`` wall seconds.
-- **lockstep** (``--lockstep``): the world advances one tick when the client has answered the
+- **lockstep** (``--lockstep``): the next tick begins when the client has answered the
   current one: a SET_POSITION_TARGET_LOCAL_NED whose ``time_boot_ms`` is at least the
-  ``time_boot_ms`` of that tick's telemetry. Until the first answer the SITL freewheels in
+  ``time_boot_ms`` of that tick's telemetry. The answer is taken in by the next tick's
+  autopilot step (as a real autopilot takes a setpoint in at its next loop), so the world
+  integrates the current tick (and the autopilot observes its result) while the client
+  computes: the two processes overlap. Until the first answer the SITL freewheels in
   real time (so a client can connect, arm and take off); after ``lockstep_timeout`` wall
   seconds without an answer it logs a warning, carries on with the last command and
   freewheels again until the client answers a tick.
@@ -100,9 +103,7 @@ class _Link:
 
     def _decode(self, codec: Codec, data: bytes, datagram: bool) -> list[Frame]:
         unknown_before = codec.stats.unknown_frames
-        events = codec.receive_frames(data)
-        if datagram:
-            events += codec.reset()
+        events = codec.receive_datagram(data) if datagram else codec.receive_frames(data)
         unknown = codec.stats.unknown_frames - unknown_before
         if unknown:
             self.unknown_ids += unknown
@@ -348,15 +349,17 @@ class Server:
                 self._send(replies)
 
     def _observe(self) -> None:
+        """The autopilot's estimator takes in the world's current state (its time
+        ``host.t_s``: the next tick's, when called after :meth:`_advance`)."""
         tel, _ = self.host.telemetry()
         tr = self.host.truth()
-        self.ap.observe(self.t_s, tel, TruthSample(tr.tether_force_on_quad_n,
-                                                   tr.tether_length_m, tr.rover_pose))
+        self.ap.observe(self.host.t_s, tel, TruthSample(tr.tether_force_on_quad_n,
+                                                        tr.tether_length_m, tr.rover_pose))
 
     def _tick_out(self) -> None:
-        """Observe, run the autopilot, send the streams (stamped with the current time)."""
-        self._observe()
-        res, control, rest = self.ap.tick_split(self.t_s)
+        """Run the autopilot on what it observed, send the streams (stamped with the current
+        time): the control part first, the rest built and sent after it."""
+        res, control = self.ap.tick_control(self.t_s)
         self.host.setpoint = res.setpoint
         self.host.set_motors(res.motors_on)
         self._tick_ms = self.ap.time_boot_ms
@@ -367,15 +370,16 @@ class Server:
         for f in self._tickers:
             f(self.t_s)
         self._send(control)
-        self._send(rest)
+        self._send(self.ap.tick_rest(self.t_s))
         for f in self._late_tickers:
             f(self.t_s)
 
     def _await_replies(self) -> None:
         """Lockstep: the tick's answer is in; wait (at most :data:`LOCKSTEP_REPLY_WAIT_S` of
-        wall time) for the answers to the polls the tick sent over Zenoh (the rover's arbiter
-        participant), which may trail the MAVLink answer -- so a reply is taken in at the next
-        tick whatever the wall-clock speed, and a handover lasts the same simulated time."""
+        wall time) for what the tick awaits over Zenoh, which may trail the MAVLink answer:
+        the answers to the polls it sent (the rover's arbiter participant) and the follower
+        rover's cmd_vel -- so each is taken in at the next tick whatever the wall-clock speed:
+        a handover lasts the same simulated time and the wheels lag the answer by one tick."""
         waiting = [w for w in self._awaiting if w() > 0]
         if not waiting:
             return
@@ -384,7 +388,17 @@ class Server:
             time.sleep(50e-6)
 
     def _advance(self) -> None:
+        """Integrate the tick's physics at once, while the client computes its answer: the
+        tick runs on what :meth:`_tick_out` gave the host (the answer to this tick is taken in
+        by the next one, as before), so the world's next state -- and its telemetry, drawn
+        here, once per state -- is ready when the answer comes. The loop's clock
+        (``self.t_s``, the time messages received meanwhile are stamped with) moves on in
+        :meth:`_commit`. The autopilot observes the new state here too: a message received
+        meanwhile is handled against it (it is the state the next tick's answer acts on)."""
         self.host.advance(self.tick_dt_s)
+        self._observe()
+
+    def _commit(self) -> None:
         self.t_s = self.host.t_s
         self.stats.ticks += 1
 
@@ -413,6 +427,7 @@ class Server:
                 it0, was_engaged = time.monotonic(), engaged
                 self._tick_out()
                 self._poll(0.0)
+                self._advance()
                 if self.lockstep and engaged:
                     deadline = time.monotonic() + self.lockstep_timeout_s
                     self.stats.lockstep_waits += 1
@@ -447,7 +462,7 @@ class Server:
                     if lag > 5 * period:
                         self.stats.overruns += 1
                         next_wall = time.monotonic()
-                self._advance()
+                self._commit()
                 if was_engaged and engaged:
                     self.stats.lockstep_wall_s += time.monotonic() - it0
                     self.stats.lockstep_sim_s += self.tick_dt_s

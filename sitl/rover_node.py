@@ -670,6 +670,9 @@ class RoverNode:
         self._gid: dict[str, bytes] = {}
         self._replies: collections.deque[bytes] = collections.deque(maxlen=64)
         self._deferred = []
+        self._unrecorded = []
+        self._cmd_in: collections.deque[tuple[bytes, bytes | None]] = collections.deque(
+            maxlen=256)
         self.query_timeout_s = 0.25
         """Wall-clock timeout of one arbiter ``get`` [s] (a lost reply is a lost poll)."""
         self.queries = 0
@@ -709,6 +712,25 @@ class RoverNode:
 
     replies_in = 0
     """Replies (or errors) received from the arbiter, counted on Zenoh's thread."""
+
+    def _take_cmd_vel(self) -> None:
+        if self._sub is not None:
+            while (sample := self._sub.try_recv()) is not None:
+                att = sample.attachment
+                self._cmd_in.append((sample.payload.to_bytes(),
+                                     None if att is None else att.to_bytes()))
+
+    def awaiting_cmd_vel(self) -> int:
+        """1 while the tick's cmd_vel has not come yet from a commander that sent one every
+        tick so far (lockstep: the serve loop waits for it, bounded, as for the arbiter's
+        replies -- so the wheels take each answer in at the same tick whatever the wall-clock
+        speed), else 0. Samples taken here are handed to the core by the next :meth:`tick`."""
+        if not self._cmd_each_tick:
+            return 0
+        self._take_cmd_vel()
+        return 0 if self._cmd_in else 1
+
+    _cmd_each_tick = False
 
     def awaiting_replies(self) -> int:
         """Polls of the latest tick without their reply yet (one arbiter answers each; an
@@ -772,22 +794,32 @@ class RoverNode:
             _quietly(self._session.close)
         self._session = None
         if self._recorder is not None:
+            for o in self._unrecorded:   # published by the last tick, not flushed
+                self._recorder.write(o)
+            self._unrecorded = []
             self._recorder.close()
 
     def tick(self, now_s: float) -> None:
         """One control tick at simulated time ``now_s`` (class docstring)."""
         while self._replies:
             self.core.arbiter_receive(self._replies.popleft(), now_s)
-        if self._sub is not None:
-            while (sample := self._sub.try_recv()) is not None:
-                att = sample.attachment
-                self.core.ingest_cmd_vel(sample.payload.to_bytes(),
-                                         None if att is None else att.to_bytes(), now_s)
+        self._take_cmd_vel()
+        got = bool(self._cmd_in)
+        while self._cmd_in:
+            payload, att = self._cmd_in.popleft()
+            self.core.ingest_cmd_vel(payload, att, now_s)
+        # a follower's commander has answered every tick (the serve loop then waits for the
+        # answer, as for the arbiter's replies: awaiting_cmd_vel); one tick without, or
+        # leading (nobody commands a leader), and it is not waited for until one comes again
+        self._cmd_each_tick = got and not self.core.leader
         outs = self.core.tick(now_s)
         if self.defer_extras:   # odometry now, the rest in flush() (after the MAVLink burst)
             self._deferred += [o for o in outs if o.topic != "odom"]
             outs = [o for o in outs if o.topic == "odom"]
-        self._publish(outs)
+            self._publish(outs, record=False)
+            self._unrecorded += outs   # recorded in flush(), off the critical path
+        else:
+            self._publish(outs)
         # the arbiter's polls before the MAVLink burst, as the odometry: the companion then
         # has them when it ticks, and answers within the tick (deferred, a poll lands in the
         # companion's next tick or later, by wall-clock speed, and the handover's simulated
@@ -799,13 +831,19 @@ class RoverNode:
     serve loop calls it after the tick's MAVLink burst, so that they overlap the companion's
     compute instead of delaying its inputs)."""
     _deferred: list[Outgoing]
+    _unrecorded: list[Outgoing]
 
     def flush(self, now_s: float) -> None:
-        """What :meth:`tick` deferred (see :attr:`defer_extras`)."""
+        """What :meth:`tick` deferred (see :attr:`defer_extras`): the other samples published,
+        and the odometry it published recorded."""
+        if self._recorder is not None:
+            for o in self._unrecorded:
+                self._recorder.write(o)
+        self._unrecorded = []
         outs, self._deferred = self._deferred, []
         self._publish(outs)
 
-    def _publish(self, outs: list[Outgoing]) -> None:
+    def _publish(self, outs: list[Outgoing], *, record: bool = True) -> None:
         for o in outs:
             pub = self._pubs.get(o.topic)
             if pub is not None:
@@ -817,7 +855,7 @@ class RoverNode:
                     pub.put(o.payload, attachment=att)
                 else:
                     pub.put(o.payload)
-            if self._recorder is not None:
+            if record and self._recorder is not None:
                 self._recorder.write(o)
 
     def _queries(self, now_s: float) -> None:

@@ -185,6 +185,7 @@ def run(args: argparse.Namespace) -> int:
                 tickers.append(node.tick)
                 late.append(node.flush)
                 awaiting.append(node.awaiting_replies)
+                awaiting.append(node.awaiting_cmd_vel)
             rc = _serve(args, host, ap, endpoints, record, tickers, late, awaiting)
             if args.rover:
                 logging.getLogger("sitl.rover").info(
