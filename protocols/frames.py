@@ -20,6 +20,7 @@ rounding.
 
 from __future__ import annotations
 
+import math
 from typing import overload
 
 import numpy as np
@@ -152,6 +153,10 @@ def wrap_pi(angle_rad: ArrayLike) -> float | FloatArray:
     float or ndarray
         A Python float for a scalar input, otherwise an array of the input's shape.
     """
+    if isinstance(angle_rad, float):   # a scalar: the same operations on a Python float
+        # (Python's float % and numpy's mod are both fmod, moved into the divisor's sign)
+        w = (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+        return w - 2.0 * math.pi if w >= math.pi else w
     a = np.asarray(angle_rad, dtype=np.float64)
     wrapped = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
     # np.mod can round up to exactly 2π for inputs a hair below an odd multiple of π.
@@ -179,6 +184,8 @@ def yaw_enu_to_ned(yaw_enu_rad: ArrayLike) -> float | FloatArray:
         Heading in radians from north, clockwise seen from above (MAVLink), wrapped to
         [-π, π): ``π/2 - yaw_enu``.  East is 0 in ENU and π/2 in NED.
     """
+    if isinstance(yaw_enu_rad, float):   # a scalar stays a Python float (the same operations)
+        return wrap_pi(0.5 * math.pi - yaw_enu_rad)
     return wrap_pi(0.5 * np.pi - np.asarray(yaw_enu_rad, dtype=np.float64))
 
 
@@ -200,6 +207,8 @@ def yaw_ned_to_enu(yaw_ned_rad: ArrayLike) -> float | FloatArray:
         Heading in radians from +x (east), counter-clockwise seen from above (ROS), wrapped
         to [-π, π): ``π/2 - yaw_ned``.  North is 0 in NED and π/2 in ENU.
     """
+    if isinstance(yaw_ned_rad, float):   # a scalar stays a Python float (the same operations)
+        return wrap_pi(0.5 * math.pi - yaw_ned_rad)
     return wrap_pi(0.5 * np.pi - np.asarray(yaw_ned_rad, dtype=np.float64))
 
 
@@ -290,8 +299,10 @@ def yaw_enu_to_quat_enu_flu(yaw_enu_rad: ArrayLike) -> FloatArray:
         about the ENU z (up) axis.
     """
     half: FloatArray = 0.5 * np.asarray(yaw_enu_rad, dtype=np.float64)
-    zero = np.zeros_like(half)
-    return np.stack([np.cos(half), zero, zero, np.sin(half)], axis=-1)
+    q = np.zeros((*half.shape, 4))
+    q[..., 0] = np.cos(half)
+    q[..., 3] = np.sin(half)
+    return q
 
 
 @overload

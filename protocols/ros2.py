@@ -103,7 +103,7 @@ def type_hash_rihs01(typename: str) -> str:
 
 def _floats(values: Iterable[Any], n: int, name: str) -> tuple[float, ...]:
     try:
-        out = tuple(float(v) for v in values)
+        out = tuple(map(float, values))
     except (TypeError, ValueError) as exc:
         raise LocalProtocolError(f"{name} must be {n} numbers: {exc}") from exc
     if len(out) != n:

@@ -244,7 +244,10 @@ class ServeStats:
 class Server:
     """The loop (module docstring). ``tickers`` are called with the simulated time once per
     tick before the physics advances, before the tick's MAVLink burst (e.g. the Zenoh rover
-    node's ``tick``: its odometry), ``late_tickers`` right after it (the node's ``flush``)."""
+    node's ``tick``: its odometry), ``late_tickers`` right after it (the node's ``flush``),
+    ``preparers`` with the next tick's time right after the physics advanced, while the client
+    computes (the node's ``prepare``: that tick's odometry, built ahead); ``awaiting`` report
+    what the last tick still waits for over Zenoh (:meth:`_await_replies`)."""
 
     def __init__(self, host: WorldHost, autopilot: MavlinkAutopilot, endpoints: Sequence[Endpoint],
                  *, tick_dt_s: float = 0.02, lockstep: bool = False, speedup: float = 1.0,
@@ -252,6 +255,7 @@ class Server:
                  tickers: Sequence[Callable[[float], object]] = (),
                  late_tickers: Sequence[Callable[[float], object]] = (),
                  awaiting: Sequence[Callable[[], int]] = (),
+                 preparers: Sequence[Callable[[float], object]] = (),
                  signing: LinkSigning | None = None) -> None:
         if speedup <= 0:
             raise ValueError("speedup must be > 0")
@@ -265,6 +269,7 @@ class Server:
         self._tickers = list(tickers)
         self._late_tickers = list(late_tickers)
         self._awaiting = list(awaiting)
+        self._preparers = list(preparers)
         self.signing = signing
         """MAVLink 2 signing on every link (None: off): out signed, in checked first."""
         self._codec = Codec(autopilot.sysid, autopilot.compid)
@@ -273,6 +278,7 @@ class Server:
         self._sel: selectors.BaseSelector | None = None
         self._stop = False
         self._answered = False
+        self._replies_due = False
         self._tick_ms = 0
         self.t_s = 0.0
 
@@ -364,6 +370,9 @@ class Server:
         self.host.set_motors(res.motors_on)
         self._tick_ms = self.ap.time_boot_ms
         self._answered = False
+        if self._replies_due:   # the rover node takes them in now: wait as late as that
+            self._replies_due = False
+            self._await_replies()
         # what the client needs for the tick first -- the rover's odometry (Zenoh is the
         # slower path), then the control burst ending with ATTITUDE -- and the rest while it
         # computes
@@ -375,8 +384,9 @@ class Server:
             f(self.t_s)
 
     def _await_replies(self) -> None:
-        """Lockstep: the tick's answer is in; wait (at most :data:`LOCKSTEP_REPLY_WAIT_S` of
-        wall time) for what the tick awaits over Zenoh, which may trail the MAVLink answer:
+        """Lockstep: the last tick's answer is in and this tick's autopilot step is done; wait
+        (at most :data:`LOCKSTEP_REPLY_WAIT_S` of wall time) before the rover node's tick for
+        what the last tick awaits over Zenoh, which may trail the MAVLink answer:
         the answers to the polls it sent (the rover's arbiter participant) and the follower
         rover's cmd_vel -- so each is taken in at the next tick whatever the wall-clock speed:
         a handover lasts the same simulated time and the wheels lag the answer by one tick."""
@@ -397,6 +407,8 @@ class Server:
         meanwhile is handled against it (it is the state the next tick's answer acts on)."""
         self.host.advance(self.tick_dt_s)
         self._observe()
+        for f in self._preparers:
+            f(self.host.t_s)
 
     def _commit(self) -> None:
         self.t_s = self.host.t_s
@@ -437,7 +449,7 @@ class Server:
                             break
                         self._poll(left)
                     if self._answered:
-                        self._await_replies()
+                        self._replies_due = True   # awaited by the next _tick_out
                     if not self._answered and not self._stop:
                         self.stats.lockstep_timeouts += 1
                         engaged = False

@@ -24,7 +24,10 @@ N_ROVER = 4
 def clamp_command(cmd: F64, p: RoverParams) -> F64:
     """[V_cmd, ω_cmd] clipped to the speed and turn-rate limits, ``(batch, 2)``."""
     vmax, wmax = vec(p.max_speed_m_s), vec(p.max_turn_rate_rad_s)
-    return np.stack([np.clip(cmd[:, 0], -vmax, vmax), np.clip(cmd[:, 1], -wmax, wmax)], axis=1)
+    out = np.empty((cmd.shape[0], 2))
+    out[:, 0] = np.clip(cmd[:, 0], -vmax, vmax)
+    out[:, 1] = np.clip(cmd[:, 1], -wmax, wmax)
+    return out
 
 
 def rhs(x: F64, cmd: F64, force_n: F64 | None, p: RoverParams) -> F64:

@@ -498,7 +498,9 @@ class RoverCore:
         out, self._pending = self._pending, []
         stamp = self.stamp_ns(now_s)
         if now_s >= self._odom_due - _EPS_S:
-            out.append(self._odometry(now_s, stamp, xy, yaw, speed))
+            prepared, self._prepared = self._prepared, None
+            out.append(prepared[1] if prepared is not None and prepared[0] == now_s
+                       else self._odometry(now_s, stamp, xy, yaw, speed))
             self._odom_due = _next_due(self._odom_due, now_s, 1.0 / self.params.odom_rate_hz)
         if now_s >= self._range_due - _EPS_S:
             out.append(self._range(stamp, xy))
@@ -512,6 +514,21 @@ class RoverCore:
                                 ros2.TWIST_STAMPED, ros2.encode_twist_stamped(applied), stamp))
         self.ticks += 1
         return out
+
+    def prepare(self, now_s: float) -> None:
+        """Build (and encode) the odometry sample of the tick at ``now_s`` [s] ahead of its
+        :meth:`tick`, from the world state the host holds now -- the state that tick reports
+        (the serve loop calls this while the client computes, right after integrating). The
+        tick publishes it unchanged; nothing happens if it is not due or the tick is another."""
+        if now_s < self._odom_due - _EPS_S:
+            return
+        _, odom = self.host.telemetry()
+        xy = np.asarray(odom.pos_m, float).reshape(-1)[:2]
+        yaw = float(np.asarray(odom.yaw_rad).reshape(-1)[0])
+        speed = float(np.asarray(odom.speed_m_s).reshape(-1)[0])
+        self._prepared = (now_s, self._odometry(now_s, self.stamp_ns(now_s), xy, yaw, speed))
+
+    _prepared: tuple[float, Outgoing] | None = None
 
     def _odometry(self, now_s: float, stamp: int, xy: np.ndarray, yaw: float,
                   speed: float) -> Outgoing:
@@ -712,6 +729,10 @@ class RoverNode:
 
     replies_in = 0
     """Replies (or errors) received from the arbiter, counted on Zenoh's thread."""
+
+    def prepare(self, now_s: float) -> None:
+        """:meth:`RoverCore.prepare` (the serve loop's ``preparers``)."""
+        self.core.prepare(now_s)
 
     def _take_cmd_vel(self) -> None:
         if self._sub is not None:

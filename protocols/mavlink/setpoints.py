@@ -228,8 +228,11 @@ def ardupilot_accepted_fields(type_mask: int, frame: int) -> UsedFields:
     )
 
 
+@functools.lru_cache(maxsize=256)
 def accepted_fields(autopilot: AutopilotName, type_mask: int, frame: int) -> UsedFields:
-    """Dispatch to :func:`px4_accepted_fields` or :func:`ardupilot_accepted_fields`."""
+    """Dispatch to :func:`px4_accepted_fields` or :func:`ardupilot_accepted_fields` (a pure
+    function of its arguments, cached: a setpoint stream repeats one combination; a refusal
+    raises every time)."""
     if autopilot == "px4":
         return px4_accepted_fields(type_mask, frame)
     if autopilot == "ardupilot":

@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
     record = open(args.record, "wb") if args.record else None
     try:
         with contextlib.ExitStack() as stack:
-            tickers, late, awaiting = [], [], []
+            tickers, late, awaiting, prepare = [], [], [], []
             if args.rover:
                 try:
                     node = _rover_node(args, host, wp)
@@ -186,7 +186,8 @@ def run(args: argparse.Namespace) -> int:
                 late.append(node.flush)
                 awaiting.append(node.awaiting_replies)
                 awaiting.append(node.awaiting_cmd_vel)
-            rc = _serve(args, host, ap, endpoints, record, tickers, late, awaiting)
+                prepare.append(node.prepare)
+            rc = _serve(args, host, ap, endpoints, record, tickers, late, awaiting, prepare)
             if args.rover:
                 logging.getLogger("sitl.rover").info(
                     "rover: cmd_vel accepted %d, rejected %s", node.accepted,
@@ -221,13 +222,14 @@ def _rover_node(args: argparse.Namespace, host: Any, wp: Any) -> Any:
 
 
 def _serve(args: argparse.Namespace, host: Any, ap: Any, endpoints: Any, record: Any,
-           tickers: list[Any], late_tickers: list[Any], awaiting: list[Any]) -> int:
+           tickers: list[Any], late_tickers: list[Any], awaiting: list[Any],
+           preparers: list[Any]) -> int:
     from sitl.mavlink_serve import Server
 
     server = Server(host, ap, endpoints, tick_dt_s=args.tick, lockstep=args.lockstep,
                     speedup=args.speedup, lockstep_timeout_s=args.lockstep_timeout,
                     record=record, tickers=tickers, late_tickers=late_tickers, awaiting=awaiting,
-                    signing=args.signing)
+                    preparers=preparers, signing=args.signing)
     try:
         server.open()
     except OSError as e:
