@@ -499,8 +499,11 @@ class RoverCore:
         stamp = self.stamp_ns(now_s)
         if now_s >= self._odom_due - _EPS_S:
             prepared, self._prepared = self._prepared, None
-            out.append(prepared[1] if prepared is not None and prepared[0] == now_s
-                       else self._odometry(now_s, stamp, xy, yaw, speed))
+            if prepared is not None and prepared[0] == now_s:
+                out.append(prepared[1])
+                self._prev_yaw = prepared[2]   # what building it would have left
+            else:
+                out.append(self._odometry(now_s, stamp, xy, yaw, speed))
             self._odom_due = _next_due(self._odom_due, now_s, 1.0 / self.params.odom_rate_hz)
         if now_s >= self._range_due - _EPS_S:
             out.append(self._range(stamp, xy))
@@ -526,9 +529,12 @@ class RoverCore:
         xy = np.asarray(odom.pos_m, float).reshape(-1)[:2]
         yaw = float(np.asarray(odom.yaw_rad).reshape(-1)[0])
         speed = float(np.asarray(odom.speed_m_s).reshape(-1)[0])
-        self._prepared = (now_s, self._odometry(now_s, self.stamp_ns(now_s), xy, yaw, speed))
+        before = self._prev_yaw
+        sample = self._odometry(now_s, self.stamp_ns(now_s), xy, yaw, speed)
+        self._prepared = (now_s, sample, self._prev_yaw)
+        self._prev_yaw = before   # the tick that publishes it moves the yaw-rate state on
 
-    _prepared: tuple[float, Outgoing] | None = None
+    _prepared: tuple[float, Outgoing, tuple[float, float] | None] | None = None
 
     def _odometry(self, now_s: float, stamp: int, xy: np.ndarray, yaw: float,
                   speed: float) -> Outgoing:

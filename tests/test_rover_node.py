@@ -395,3 +395,23 @@ def test_rmw_zenoh_bad_attachments_never_move_the_rover(attachment):
     if attachment is not None and len(attachment) == 33 and attachment[16] == 16:
         attachment = attachment[:32]
     harness(KeyStyle.RMW_ZENOH).check_rejected(twist(0.5), attachment)
+
+
+def test_prepared_odometry_is_the_ticks_own():
+    """RoverCore.prepare (the serve loop builds the odometry while the client computes) gives
+    the tick the sample it would have built itself, byte for byte, tick after tick; a
+    prepared sample for another time is not used."""
+    host_a, a = make((1.0, 2.0, 0.3))
+    host_b, b = make((1.0, 2.0, 0.3))
+    for core in (a, b):
+        core.set_leader(False)
+    t = 0.0
+    for k in range(30):
+        t = round(t + 0.02, 9)
+        for host in (host_a, host_b):
+            host.rover_cmd = np.array([0.4, 0.2])
+            host.advance(0.02)
+        a.prepare(t if k != 7 else t + 0.02)   # tick 7: prepared for the wrong time
+        odom_a = [o.payload for o in a.tick(t) if o.topic == "odom"]
+        odom_b = [o.payload for o in b.tick(t) if o.topic == "odom"]
+        assert odom_a == odom_b and len(odom_a) == 1, k
