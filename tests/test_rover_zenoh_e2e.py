@@ -377,3 +377,53 @@ def test_lockstep_node_on_a_shared_session_stops_exactly_on_the_deadline():
         if client is not None:
             client.close()
         shared.close()
+
+
+@pytest.mark.timeout(30)
+def test_lockstep_node_awaits_the_cmd_vel_of_a_commander_that_answers_every_tick():
+    """awaiting_cmd_vel (the serve loop's wait before the next tick): 0 until a commander has
+    sent a cmd_vel every tick, then 1 until the tick's command has come, and 0 again for a
+    tick without one (a commander that stopped is not waited for)."""
+    from companion import zenoh_config
+    from companion.core.params import WorldParams
+    from sitl.host import WorldHost
+    from sitl.rover_node import RoverNode
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    conf = zenoh_config.build_config(zenoh_config.ZenohOptions(listen=(endpoint,)), [])
+    host = WorldHost(WorldParams(), np.array([0.0, 0.0, 6.2]), np.zeros(3))
+    shared = zenoh.open(conf)
+    client = None
+    try:
+        node = RoverNode(host, shared).open()
+        client = plain_session(endpoint)
+        pub = client.declare_publisher("cmd_vel")
+
+        def arrived(within_s: float = 2.0) -> bool:
+            until = time.monotonic() + within_s
+            while time.monotonic() < until:
+                if node.awaiting_cmd_vel() == 0:
+                    return True
+                time.sleep(0.001)
+            return False
+
+        assert node.awaiting_cmd_vel() == 0          # nobody has commanded yet
+        t = 0.0
+        for k in range(5):                            # a command a tick
+            pub.put(twist_cdr(0.3, 0.0))
+            if k > 0:
+                assert arrived(), k                   # waited for, and it came
+            else:
+                time.sleep(0.05)
+            node.tick(t)
+            assert host.rover_cmd[0] == pytest.approx(0.3)
+            host.advance(TICK_S)
+            t += TICK_S
+        assert node.awaiting_cmd_vel() == 1           # the next tick's has not come yet
+        node.tick(t)                                  # a tick without one
+        assert node.awaiting_cmd_vel() == 0           # ... then it is not waited for
+    finally:
+        if client is not None:
+            client.close()
+        shared.close()
