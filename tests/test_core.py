@@ -275,9 +275,10 @@ def test_core_sees_only_telemetry_shaped_inputs():
     seen: list[cc.CoreInputs] = []
     r = loop.run(sc, wp, cc.CoreParams(), on_tick=lambda t, inp: seen.append(inp))
     assert {f.name for f in dataclasses.fields(cc.CoreInputs)} == {
-        "quad", "rover", "role", "quad_mission", "hold_follower"}
-    for inp in seen:
+        "quad", "rover", "role", "quad_mission", "hold_follower", "quad_samples"}
+    for inp in seen:   # quad_samples: stamped telemetry, given by the companion over a link
         assert type(inp.quad) is QuadTelemetry and type(inp.rover) is RoverOdometry
+        assert inp.quad_samples is None
     pos_in = np.stack([inp.quad.pos_m for inp in seen])
     assert not np.allclose(pos_in, r.quad_pos_m)     # noisy telemetry, not the truth
     assert np.abs(pos_in - r.quad_pos_m).max() < 0.1
@@ -368,3 +369,82 @@ def test_a_quad_that_leads_again_rejoins_its_path_without_a_step():
     print(f"\nhand-back setpoint step: rejoin 2 s {1e3 * steps[2.0]:.1f} mm, paper "
           f"{1e3 * steps[0.0]:.0f} mm")
     assert steps[2.0] < 0.02 and steps[0.0] > 0.1  # ... and rejoins without the step
+
+
+def _eso_samples(force_n, seconds=3.0):
+    """The quad hovering under a constant force (as _eso_run): each control period's stamped
+    samples (attitude, position, thrust) and the per-tick ESO's estimates."""
+    params = WorldParams()
+    wm = world.build(params)
+    ep = eso.EsoParams()
+    x = world.initial_state(wm, 1, np.array([[0.0, 0.0, 2.0]]))
+    u = dataclasses.replace(world.hold_inputs(x, wm), extra_force_n=force_n)
+    ticks = []
+    for k in range(round(seconds / DT)):
+        if k:
+            for _ in range(round(DT / params.physics_dt_s)):
+                x = world.step(x, u, params.physics_dt_s, wm)
+        tel = sense.quad_telemetry(x, u.setpoint, wm, None)
+        ms = 20 * k
+        ticks.append((tel, (eso.Sample(ms, "thrust", tel.thrust_norm.copy()),
+                            eso.Sample(ms, "attitude", np.concatenate([tel.att_rad[0],
+                                                                       tel.rates_rad_s[0]])),
+                            eso.Sample(ms, "position", np.concatenate([tel.pos_m[0],
+                                                                       tel.vel_m_s[0]])))))
+    return params, ep, ticks
+
+
+def test_resequenced_eso_in_order_is_the_per_tick_eso_and_late_samples_find_their_place():
+    """The ESO on stamped samples (CoreInputs.quad_samples, the companion over a link): fed one
+    tick's samples per tick in order, it is the per-tick ESO (to 1e-12); fed the same samples
+    shuffled within 0.2 s and with 20 % lost, it ends near the same estimate, where the
+    per-tick ESO on the newest sample each tick (what the companion did) is far off."""
+    f = np.array([[1.5, -0.8, -4.0]])
+    params, ep, ticks = _eso_samples(f)
+    d = eso.design(params.quad, ep, DT)
+    tel0 = ticks[0][0]
+    xh = eso.initial_estimate(eso.measurement(tel0.att_rad, tel0.rates_rad_s, tel0.pos_m,
+                                              tel0.vel_m_s))
+    up = eso.input_vector(tel0.att_rad, tel0.thrust_norm, params.quad, ep, ep.model)
+    log = eso.SampleLog()
+    for i, (tel, smp) in enumerate(ticks):
+        log = eso.resequence(log, smp, d, params.quad, ep, 0.0)
+        if i:
+            y = eso.measurement(tel.att_rad, tel.rates_rad_s, tel.pos_m, tel.vel_m_s)
+            xh = eso.step(xh, up, y, d)
+            up = eso.input_vector(tel.att_rad, tel.thrust_norm, params.quad, ep, ep.model)
+        np.testing.assert_allclose(log.post[-1][1], xh[0], rtol=0, atol=1e-12)
+    assert log.late == log.dropped == 0
+    # a lossy, jittery link: each sample lost with p 0.2, else delayed U(1, 200) ms
+    rng = np.random.default_rng(3)
+    arrivals = sorted((20 * i + rng.uniform(1, 200), j, s) for i, (_, smp) in enumerate(ticks)
+                      for j, s in enumerate(smp) if rng.random() >= 0.2)
+    log, newest, k = eso.SampleLog(), None, 0
+    naive_x, naive_u = None, None
+    for i in range(len(ticks) + 10):
+        batch = []
+        while k < len(arrivals) and arrivals[k][0] <= 20 * i:
+            batch.append(arrivals[k][2])
+            k += 1
+        log = eso.resequence(log, tuple(batch), d, params.quad, ep, 0.0)
+        for s in batch:   # the newest of each kind, older ones dropped, as the cache does
+            if newest is None:
+                newest = {}
+            if s.stamp_ms >= newest.get(s.kind, (-1, None))[0]:
+                newest[s.kind] = (s.stamp_ms, s.values)
+        if newest and {"attitude", "position", "thrust"} <= newest.keys():
+            a, pv = newest["attitude"][1], newest["position"][1]
+            y = eso.measurement(a[None, :3], a[None, 3:], pv[None, :3], pv[None, 3:])
+            un = eso.input_vector(a[None, :3], newest["thrust"][1], params.quad, ep, ep.model)
+            naive_x = eso.initial_estimate(y) if naive_x is None else eso.step(
+                naive_x, naive_u, y, d)
+            naive_u = un
+    assert log.late > 50 and log.post[-1][0] == 20 * (len(ticks) - 1)
+    err = np.abs(log.post[-1][1][12:] - xh[0, 12:]).max()
+    print(f"late {log.late}; resequenced vs in-order {err:.2e} N, the newest-sample ESO "
+          f"{np.abs(naive_x[0, 12:] - xh[0, 12:]).max():.3f} N off")
+    assert err < 0.05 and np.allclose(log.post[-1][1][12:], f[0], rtol=0.02)
+    # window 0 is off: the core steps on the tick's sample as without samples
+    assert eso.EsoParams(resequence_window_s=0.0).resequence_window_s == 0.0
+    with pytest.raises(ParameterError):
+        eso.EsoParams(resequence_window_s=-1.0)

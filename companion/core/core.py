@@ -120,6 +120,12 @@ class CoreInputs:
     in-process loop's pre-roll, the companion before ``--mission-start``): a follower that
     tracked the tether's small pre-mission pulls drifted (a rover ended up reversed after a
     long hover) and started the mission from a state the other loop did not share."""
+    quad_samples: tuple[eso.Sample, ...] | None = None
+    """The quad's telemetry messages (attitude, position, thrust) that arrived since the last
+    tick, stamped on the autopilot's clock, in arrival order (batch of one): the ESO then runs
+    on its samples' clock, in stamp order (:func:`companion.core.eso.resequence`; off with
+    ``eso.resequence_window_s = 0``). None: ``quad`` is this tick's sample and the ESO steps
+    once on it (the in-process loop)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,6 +166,8 @@ class CoreState:
     """A re-leading quad's setpoint minus its path ``(b, 2)`` [m] at the switch (None: none)."""
     rejoin_t0_s: F64 | None = None
     """When each element's rejoin started ``(b,)`` [s]."""
+    eso_log: eso.SampleLog | None = None
+    """The ESO on stamped samples (``CoreInputs.quad_samples``), else None."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -232,7 +240,15 @@ def step(state: CoreState, inp: CoreInputs, now_s: float,
     q = inp.quad
     role = inp.role
     # 1. tether force on the quad (eq. 35)
-    eso_x = eso.step(state.eso_x, state.eso_u, _measurement(inp), d.eso)
+    eso_log = state.eso_log
+    if inp.quad_samples is not None and p.eso.resequence_window_s > 0.0:
+        if q.pos_m.shape[0] != 1:
+            raise ValueError("CoreInputs.quad_samples needs a batch of one")
+        eso_log = eso.resequence(eso_log or eso.SampleLog(), inp.quad_samples, d.eso,
+                                 p.quad, p.eso, float(q.thrust_norm[0]))
+        eso_x = eso_log.post[-1][1][None] if eso_log.post else state.eso_x
+    else:
+        eso_x = eso.step(state.eso_x, state.eso_u, _measurement(inp), d.eso)
     eso_u = eso.input_vector(q.att_rad, q.thrust_norm, p.quad, p.eso, p.eso.model)
     f_quad = eso.force_estimate_n(eso_x)
     # 2. the follower and the force it feels
@@ -307,7 +323,8 @@ def step(state: CoreState, inp: CoreInputs, now_s: float,
     rover_cmd = np.where(rover_active[:, None] & (not inp.hold_follower), twist, 0.0)
     new_state = CoreState(eso_x=eso_x, eso_u=eso_u, adm=adm_state, est=est, m28=m28_state,
                           role=role.copy(), quad_sp=quad_sp, t_s=now_s,
-                          rejoin_offset=rejoin_offset, rejoin_t0_s=rejoin_t0)
+                          rejoin_offset=rejoin_offset, rejoin_t0_s=rejoin_t0,
+                          eso_log=eso_log)
     out = CoreOutputs(quad_setpoint=quad_sp, rover_cmd=rover_cmd, rover_cmd_active=rover_active,
                       force_on_quad_n=f_quad, leader_pos_m=leader_pos, leader_vel_m_s=leader_vel,
                       follower_ref_m=ref_pos, role=role.copy())

@@ -69,6 +69,13 @@ class EsoParams:
     hover_thrust_norm: Scalar = 9.81 / 25.6
     """Normalised collective thrust at hover (PX4 MPC_THR_HOVER, ArduPilot MOT_THST_HOVER) [-];
     the SITL's value, m·g over 4·b·ω_max²."""
+    resequence_window_s: float = 0.5
+    """With stamped samples (:func:`resequence`, the companion over a link): how far back [s,
+    autopilot clock, behind the newest position sample] a late sample is still put in its
+    place and the observer re-run from there. 0: off — the observer steps once per control
+    tick on the newest sample whatever its stamp (the in-process loop's way). 0.5 s covers the
+    1–200 ms jitter of the chaos link (reliability.md §5) with room, and is the companion's
+    telemetry watchdog: an older sample means a HOLD anyway."""
 
     def __post_init__(self) -> None:
         if self.model not in ("measured_attitude", "paper_linear"):
@@ -77,6 +84,7 @@ class EsoParams:
         for name in ("pole_factor", "tracking_bandwidth_rad_s", "hover_thrust_norm"):
             _check("EsoParams." + name, getattr(self, name), positive=True)
         _check("EsoParams.pole_spread", self.pole_spread, nonneg=True)
+        _check("EsoParams.resequence_window_s", self.resequence_window_s, nonneg=True)
         if not np.all(np.asarray(self.hover_thrust_norm) < 1.0):
             raise ParameterError("EsoParams.hover_thrust_norm must be < 1")
 
@@ -197,6 +205,131 @@ def step(x_hat: F64, u_prev: F64, y: F64, d: EsoDesign) -> F64:
     x_bar[:, m.PSI] = y[:, m.PSI] + np.angle(np.exp(1j * (x_bar[:, m.PSI] - y[:, m.PSI])))
     innov = y - x_bar[:, :12]
     return x_bar + _rowwise(d.gain, innov)
+
+
+SampleKind = Literal["attitude", "position", "thrust"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Sample:
+    """One telemetry message's content, stamped on the autopilot's clock."""
+
+    stamp_ms: int
+    """The message's ``time_boot_ms`` [ms]."""
+    kind: SampleKind
+    values: F64
+    """attitude: [Φ Θ Ψ p q r] (ENU/FLU, rad, rad/s); position: [x y z vx vy vz] (ENU, m,
+    m/s); thrust: [normalised collective thrust]."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleLog:
+    """The observer on its samples' own clock (:func:`resequence`): the recent samples of each
+    kind, by stamp, and the estimate after each position sample's correction."""
+
+    att: tuple[tuple[int, F64], ...] = ()
+    pos: tuple[tuple[int, F64], ...] = ()
+    thrust: tuple[tuple[int, F64], ...] = ()
+    post: tuple[tuple[int, F64], ...] = ()
+    """(stamp of a position sample, x̂ ``(15,)`` after it), ascending."""
+    late: int = 0
+    """Samples that arrived after a newer one of their kind and were put in their place."""
+    dropped: int = 0
+    """Samples too old for the window (or repeated stamps), ignored."""
+
+
+def _at(items: tuple[tuple[int, F64], ...], t_ms: float) -> F64 | None:
+    """The newest item stamped at or before ``t_ms`` (the oldest if none is), None if empty."""
+    best = None
+    for st, v in items:
+        if st <= t_ms + 1e-9:
+            best = v
+        else:
+            break
+    if best is None and items:
+        best = items[0][1]
+    return best
+
+
+def resequence(log: SampleLog, new: tuple[Sample, ...], d: EsoDesign, p: QuadParams,
+               ep: EsoParams, fallback_thrust_norm: float) -> SampleLog:
+    """The observer fed by stamped samples in stamp order, whatever order they arrived in
+    (batch of one).
+
+    A link loses and reorders the autopilot's messages: stepping once per control tick on the
+    newest one makes the observer predict a period of motion that a repeated sample then
+    contradicts, and jump several periods at once when a late one is newer — each an innovation
+    that reads as a tether force. Here each position sample (LOCAL_POSITION_NED: the
+    translational measurement the force is estimated from) is a correction at its own stamp,
+    the periods in between are predictions with the input of the newest attitude and thrust
+    samples stamped before them (the control period's grid: the stamp gap rounded to periods),
+    and a late sample re-runs the observer from the last estimate before it (kept for
+    ``ep.resequence_window_s``). The estimate to use is ``post[-1]``: the force at the newest
+    position sample. Without a thrust sample in the window, ``fallback_thrust_norm``."""
+    dt_ms = 1000.0 * d.dt_s
+    window_ms = 1000.0 * ep.resequence_window_s
+    lists = {"attitude": list(log.att), "position": list(log.pos), "thrust": list(log.thrust)}
+    newest_pos = log.pos[-1][0] if log.pos else None
+    earliest: int | None = None
+    late, dropped = log.late, log.dropped
+    for smp in new:
+        items = lists[smp.kind]
+        st = int(smp.stamp_ms)
+        stamps = [s for s, _ in items]
+        floor = (newest_pos if newest_pos is not None else st) - window_ms
+        if st in stamps or st < floor:
+            dropped += 1
+            continue
+        if stamps and st < stamps[-1]:
+            late += 1
+        i = int(np.searchsorted(np.asarray(stamps, dtype=float), st))
+        items.insert(i, (st, np.asarray(smp.values, dtype=float).reshape(-1)))
+        if smp.kind == "position":
+            newest_pos = st if newest_pos is None else max(newest_pos, st)
+        earliest = st if earliest is None else min(earliest, st)
+    if newest_pos is None or earliest is None:
+        return dataclasses.replace(log, late=late, dropped=dropped)
+    keep = newest_pos - window_ms
+    att = tuple(x for x in lists["attitude"] if x[0] >= keep) or tuple(lists["attitude"][-1:])
+    thr = tuple(x for x in lists["thrust"] if x[0] >= keep)   # none: the fallback
+    pos = tuple(x for x in lists["position"] if x[0] >= keep)
+    # restart from the last estimate before the earliest new sample (or the oldest kept one)
+    post = [x for x in log.post if x[0] >= keep]
+    base = [x for x in post if x[0] < earliest]
+    if not base and post:
+        base = post[:1]
+    if not base:   # no estimate yet: start at the oldest position sample, zero force
+        if not att:
+            return SampleLog(att, pos, thr, (), late, dropped)
+        y0 = _measurement_at(att, pos[0][0], pos[0][1])
+        base = [(pos[0][0], initial_estimate(y0)[0])]
+    out = list(base)
+    t_prev, x = base[-1][0], base[-1][1][None]
+
+    def u_at(t: float) -> F64:
+        a = _at(att, t)
+        th = _at(thr, t)
+        assert a is not None
+        tn = np.array([fallback_thrust_norm if th is None else float(th[0])])
+        return input_vector(a[None, 0:3], tn, p, ep, d.model)
+
+    max_steps = max(1, round(window_ms / dt_ms))
+    for st, pv in pos:
+        if st <= t_prev:
+            continue
+        n = min(max_steps, max(1, round((st - t_prev) / dt_ms)))
+        for j in range(n - 1):
+            x = _rowwise(d.phi, x) + _rowwise(d.gamma, u_at(t_prev + j * dt_ms))
+        x = step(x, u_at(t_prev + (n - 1) * dt_ms), _measurement_at(att, st, pv), d)
+        out.append((st, x[0].copy()))
+        t_prev = st
+    return SampleLog(att, pos, thr, tuple(out), late, dropped)
+
+
+def _measurement_at(att: tuple[tuple[int, F64], ...], t_ms: float, pos_vel: F64) -> F64:
+    a = _at(att, t_ms)
+    assert a is not None
+    return measurement(a[None, 0:3], a[None, 3:6], pos_vel[None, 0:3], pos_vel[None, 3:6])
 
 
 def force_estimate_n(x_hat: F64) -> F64:
