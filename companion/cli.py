@@ -103,6 +103,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true",
                    help="answer every telemetry tick as soon as it arrives (SITL lockstep) "
                    "instead of ticking on the wall clock")
+    p.add_argument("--vehicle-clock", choices=("newest", "projected"), default=None,
+                   help="the autopilot's clock as the companion reads it: the newest "
+                   "ATTITUDE stamp, or that clock carried on by the wall clock from the "
+                   "fastest recent sample (default: newest with --lockstep, else projected; "
+                   "docs/companion.md)")
     p.add_argument("--mission-start", type=float, default=None, metavar="S",
                    help="the autopilot's clock at which mission time 0 is [s] (agree it with "
                    "the SITL's --mission-start); default: the mission starts when the "
@@ -194,6 +199,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             return 1
         arbiter_link = None
         role_source: Any = mi.ScenarioRoles(m)
+        runtime: list[Runtime] = []   # the arbiter reads the runtime's vehicle clock
         if args.roles == "arbiter":
             from companion.arbiter_link import ArbiterHost, ArbiterLink, ArbiterRoles
 
@@ -210,8 +216,13 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                 return 1
 
             def autopilot_clock() -> float | None:
+                # the runtime's reading of it (--vehicle-clock), once the runtime exists
                 att = mav.cache.attitude
-                return None if att is None else att.time_boot_ms / 1000.0
+                if att is None:
+                    return None
+                if runtime:
+                    return runtime[0].vehicle_time(runtime[0].clock())
+                return att.time_boot_ms / 1000.0
 
             role_source = ArbiterRoles(host, arbiter_link, autopilot_clock)
         sup = Supervisor(sup_cfg, now=0.0)
@@ -220,7 +231,9 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                                    duration_s=args.duration, takeoff_alt_m=args.takeoff,
                                    origin_enu_m=args.origin,
                                    mission_start_s=args.mission_start,
+                                   vehicle_clock=args.vehicle_clock,
                                    envelope=envelope))
+        runtime.append(rt)
 
         def on_signal(signum: int, frame: Any) -> None:
             rt.stop_requested, rt.stop_reason = True, signal.Signals(signum).name

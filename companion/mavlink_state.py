@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.core.eso import Sample
 from companion.core.telemetry import QuadTelemetry
 from protocols import attitude, frames
 from protocols.mavlink import modes
@@ -84,6 +85,14 @@ USED_MESSAGES: frozenset[str] = frozenset({
 rest is CRC-checked, recorded, counted and dropped undecoded)."""
 
 
+SAMPLE_QUEUE = 256
+"""The stamped-sample queue's length: 1.7 s of the three 50 Hz streams (the ESO keeps 0.5 s)."""
+
+
+CLOCK_SAMPLES_MAX = 512
+"""At most this many ATTITUDE arrivals kept for :meth:`TelemetryCache.projected_clock`."""
+
+
 class TelemetryCache:
     """Newest value of each message of interest (module docstring)."""
 
@@ -108,6 +117,13 @@ class TelemetryCache:
         """Messages dropped for bad values, by kind."""
         self.mismatch = False
         """A HEARTBEAT said a different autopilot than ``--autopilot`` forced."""
+        self._clock: deque[tuple[float, float]] = deque()
+        """(arrival time, ``time_boot_ms``/1000 − arrival time) of each ATTITUDE, recent ones
+        (:meth:`projected_clock`)."""
+        self.samples: deque[tuple[str, int, tuple[float, ...]]] = deque(maxlen=SAMPLE_QUEUE)
+        """Every finite ATTITUDE, LOCAL_POSITION_NED and ATTITUDE_TARGET as it arrived,
+        overtaken ones included: ``(kind, time_boot_ms, values)`` (MAVLink frames; see
+        :func:`eso_samples`), for the consumer to drain (the runtime, into the ESO)."""
 
     @property
     def autopilot(self) -> modes.AutopilotName | None:
@@ -140,6 +156,10 @@ class TelemetryCache:
             if not _finite(*v):
                 self._reject(kind)
                 return
+            self.samples.append(("attitude", int(msg.time_boot_ms), v))
+            self._clock.append((now, int(msg.time_boot_ms) / 1000.0 - now))
+            while len(self._clock) > CLOCK_SAMPLES_MAX:
+                self._clock.popleft()
             if self._overtaken(self.attitude, msg, now):
                 self._reject(f"{kind}:reordered")
                 return
@@ -150,6 +170,7 @@ class TelemetryCache:
             if not _finite(*v):
                 self._reject(kind)
                 return
+            self.samples.append(("position", int(msg.time_boot_ms), v))
             if self._overtaken(self.local_position, msg, now):
                 self._reject(f"{kind}:reordered")
                 return
@@ -160,6 +181,7 @@ class TelemetryCache:
                 self._reject(kind)
                 return
             self.thrust = Scalar(float(msg.thrust), now)
+            self.samples.append(("thrust", int(msg.time_boot_ms), (float(msg.thrust),)))
         elif kind == "HIGHRES_IMU":
             if not _finite(msg.zacc):
                 self._reject(kind)
@@ -186,6 +208,19 @@ class TelemetryCache:
         ``time_boot_ms``: the core's, the mission's) monotonic."""
         return (cached is not None and int(msg.time_boot_ms) < cached.time_boot_ms
                 and now - cached.t_s <= self.REORDER_WINDOW_S)
+
+    def projected_clock(self, now: float, window_s: float) -> float | None:
+        """The autopilot's clock at ``now`` [s], projected from the ATTITUDE stamps that
+        arrived in the last ``window_s``: ``now`` plus the largest (stamp − arrival time) among
+        them — the sample that came fastest bounds the link's delay. The newest stamp alone
+        lags by each sample's own delay (1–200 ms on the chaos link, and still more while
+        samples are lost or overtaken: mean 81 ms, σ 41 ms measured) and stalls and jumps with
+        it. None without a recent ATTITUDE."""
+        while self._clock and self._clock[0][0] < now - window_s:
+            self._clock.popleft()
+        if not self._clock:
+            return None
+        return now + max(off for _, off in self._clock)
 
     # -- ages and readiness ----------------------------------------------------------------
 
@@ -231,6 +266,27 @@ def quad_telemetry(att: Attitude, pos: LocalPosition, thrust_norm: float,
                          thrust_norm=np.array([float(thrust_norm)]))
 
 
+def eso_samples(entries: Any, origin_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+                ) -> tuple[Sample, ...]:
+    """:attr:`TelemetryCache.samples` entries as the core's stamped ESO samples, with the
+    frame conversions of :func:`quad_telemetry` (attitude → ENU/FLU, position → ENU +
+    ``origin_enu_m``)."""
+    out = []
+    for kind, stamp, v in entries:
+        if kind == "attitude":
+            phi, theta, psi = attitude.euler_ned_frd_to_enu_flu(v[0], v[1], v[2])
+            rates = frames.frd_to_flu(np.asarray(v[3:6]))
+            vals = np.array([phi, theta, psi, rates[0], rates[1], rates[2]])
+        elif kind == "position":
+            vals = np.concatenate([
+                frames.ned_to_enu(np.asarray(v[0:3])) + np.asarray(origin_enu_m),
+                frames.ned_to_enu(np.asarray(v[3:6]))])
+        else:
+            vals = np.array([v[0]])
+        out.append(Sample(stamp, kind, vals))
+    return tuple(out)
+
+
 def enu_setpoint_to_ned(sp_enu: Any, origin_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
                         ) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
     """A core setpoint row ``(7,)`` [x y z vx vy vz yaw] ENU → (position NED relative to the
@@ -244,4 +300,5 @@ def enu_setpoint_to_ned(sp_enu: Any, origin_enu_m: tuple[float, float, float] = 
 
 
 __all__ = ["Attitude", "Heartbeat", "LocalPosition", "TelemetryCache", "enu_setpoint_to_ned",
+           "eso_samples",
            "quad_telemetry", "thrust_from_imu"]

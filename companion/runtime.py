@@ -34,19 +34,20 @@ import selectors
 import statistics
 import time
 from collections.abc import Callable
-from typing import Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 
 from companion import supervisor as sv
 from companion.core import core as cc
-from companion.core import roles
+from companion.core import eso, roles
 from companion.core.telemetry import RoverOdometry
 from companion.mavlink_link import MavlinkLink, control_mode_name, takeoff_steps
 from companion.mavlink_state import (
     LANDED_STATE_IN_AIR,
     LANDED_STATE_ON_GROUND,
     enu_setpoint_to_ned,
+    eso_samples,
     quad_telemetry,
     thrust_from_imu,
 )
@@ -94,6 +95,27 @@ class RuntimeConfig:
     """The autopilot's clock at which mission time 0 is [s] (a SITL run gives both sides the
     same); None: mission time starts, and runs, while the core drives (ACTIVE)."""
     role_gap_s: float = 0.5
+    vehicle_clock: Literal["newest", "projected"] | None = None
+    """How the autopilot's clock (the mission's, the core's, the supervisor's timers) is read:
+    ``"newest"`` — the newest ATTITUDE ``time_boot_ms``; ``"projected"`` — that clock carried
+    on by the wall clock from the recent sample that came fastest
+    (:meth:`Runtime.vehicle_time`); None: newest in lockstep (the SITL's clock only moves
+    with the ticks), projected at a fixed rate. Measured, 30 s circle under 20 % loss + 1–200
+    ms jitter: the newest stamp lags the autopilot by 81 ± 41 ms, so the leader's mission
+    setpoint stalled and jumped with each late or lost sample."""
+    eso_on_samples: bool | None = None
+    """Hand the core every stamped telemetry sample since its last step, so that its ESO runs
+    in stamp order (:func:`companion.core.eso.resequence`); else the ESO steps once per tick
+    on the newest sample. None: on at a fixed rate, off in lockstep — there each tick brings
+    exactly one sample of each kind, in order (measured), so it only changes the arbiter's
+    handover gap, where the tick ESO stands still: 1.1 % → 2.1 % off the in-process circle.
+    Measured at a fixed rate under 20 % loss + 1–200 ms jitter: horizontal force error 0.054 →
+    0.013 N RMS (clean link 0.005 N): the geometric leader estimate turns 1 N of it into
+    ≈ 1.2 m."""
+    vehicle_clock_window_s: float = 1.0
+    """``"projected"``: the recent samples are those of the last this long [s, wall clock]:
+    ≈ 40 ATTITUDE at 50 Hz with 20 % lost, the fastest of which comes ≈ 5 ms after its stamp
+    on the 1–200 ms chaos link; a clock that slips (an overloaded SITL) is followed within it."""
     envelope: gate.Envelope = dataclasses.field(default_factory=gate.Envelope)
     """The semantic gate's envelope (``[gate]`` in ``--params``): every setpoint and cmd_vel
     is checked against it before it leaves (:meth:`Runtime._send_quad`,
@@ -173,8 +195,40 @@ class Runtime:
     # -- observation ------------------------------------------------------------------------
 
     def vehicle_time(self, now: float) -> float:
+        """The autopilot's clock at wall time ``now`` [s]: the newest ATTITUDE's
+        ``time_boot_ms`` (lockstep, or ``vehicle_clock="newest"``), or with
+        ``vehicle_clock="projected"`` (fixed-rate pacing's default) that clock carried on by
+        the wall clock from the fastest recent sample (:meth:`TelemetryCache.projected_clock`),
+        never behind the newest stamp nor running backwards."""
         att = self.mav.cache.attitude
-        return att.time_boot_ms / 1000.0 if att is not None else now
+        if att is None:
+            return now
+        newest = att.time_boot_ms / 1000.0
+        if self._clock_mode() != "projected":
+            return newest
+        proj = self.mav.cache.projected_clock(now, self.cfg.vehicle_clock_window_s)
+        vt = newest if proj is None else max(newest, proj)
+        if self._vt_last is not None and self._vt_last - 1.0 < vt < self._vt_last:
+            vt = self._vt_last   # a fast sample left the window: hold, do not step back
+        self._vt_last = vt
+        return vt
+
+    _vt_last: float | None = None
+
+    def _eso_samples(self) -> tuple[eso.Sample, ...] | None:
+        """The quad's stamped samples since the last core step, for the ESO
+        (``RuntimeConfig.eso_on_samples``), or None (the ESO steps on the tick's sample)."""
+        c = self.mav.cache
+        on = self.cfg.eso_on_samples
+        if not (on if on is not None else not self.cfg.lockstep):
+            return None
+        out = eso_samples(c.samples, self.cfg.origin_enu_m)
+        c.samples.clear()
+        return out
+
+    def _clock_mode(self) -> str:
+        mode = self.cfg.vehicle_clock
+        return mode if mode is not None else ("newest" if self.cfg.lockstep else "projected")
 
     def _enu_pose(self) -> np.ndarray | None:
         """The quad's current [x y z yaw] ENU (scenario frame), or None."""
@@ -367,7 +421,8 @@ class Runtime:
                                 role=np.array([self._role], dtype=np.int64),
                                 quad_mission=self.mission.quad_row(
                                     self.mission_t_s if pre is None else pre)[None],
-                                hold_follower=pre is not None)
+                                hold_follower=pre is not None,
+                                quad_samples=self._eso_samples())
             out = self.core.step(inp, self.vehicle_time(now))
             t1 = time.perf_counter()
             self._last_out = out
