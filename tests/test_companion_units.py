@@ -19,6 +19,7 @@ from companion.mavlink_state import (
     LocalPosition,
     TelemetryCache,
     enu_setpoint_to_ned,
+    eso_samples,
     quad_telemetry,
     thrust_from_imu,
 )
@@ -433,6 +434,30 @@ def test_cache_detects_autopilot_and_mode_and_rejects_bad_values():
     ap.receive(mav.MAVLink_heartbeat_message(2, 3, 81 | 8, 4, 4, 3), 1, 1, 0.0)
     assert ap.autopilot == "ardupilot" and ap.heartbeat.mode == "GUIDED"
     assert ap.telemetry_age(0.0) == math.inf
+
+
+
+def test_cache_keeps_every_stamped_sample_and_projects_the_autopilot_clock():
+    """Every finite ATTITUDE / LOCAL_POSITION_NED / ATTITUDE_TARGET goes to the sample queue,
+    an overtaken one too (the cached value keeps the newer); the projected clock is the wall
+    clock plus the largest (stamp − arrival) of the window: the fastest sample's."""
+    c = TelemetryCache()
+    c.receive(mav.MAVLink_attitude_message(1040, 0, 0, 0, 0, 0, 0), 1, 1, 10.045)   # 5 ms
+    c.receive(mav.MAVLink_attitude_message(1000, 0, 0, 0, 0, 0, 0), 1, 1, 10.150)   # 150 ms
+    c.receive(mav.MAVLink_attitude_message(1020, 0, 0, 0, 0, 0, 0), 1, 1, 10.160)   # 140 ms
+    c.receive(mav.MAVLink_local_position_ned_message(1020, 1, 2, 3, 0, 0, 0), 1, 1, 10.161)
+    c.receive(mav.MAVLink_attitude_target_message(1020, 7, [1, 0, 0, 0], 0, 0, 0, 0.4),
+              1, 1, 10.162)
+    assert c.attitude.time_boot_ms == 1040 and c.rejected == {"ATTITUDE:reordered": 2}
+    assert [(k, st) for k, st, _ in c.samples] == [
+        ("attitude", 1040), ("attitude", 1000), ("attitude", 1020), ("position", 1020),
+        ("thrust", 1020)]
+    (s_pos,) = [s for s in eso_samples(c.samples, (5.0, 0.0, 0.0)) if s.kind == "position"]
+    np.testing.assert_allclose(s_pos.values[:3], [7.0, 1.0, -3.0])   # NED → ENU + origin
+    assert c.projected_clock(10.200, 1.0) == pytest.approx(10.200 + 1.040 - 10.045)
+    # the fast one leaves the window: the next fastest (140 ms) sets it; then none is left
+    assert c.projected_clock(11.100, 1.0) == pytest.approx(11.100 + 1.020 - 10.160)
+    assert c.projected_clock(11.200, 1.0) is None
 
 
 # --- per-autopilot commands, URLs, mission -----------------------------------------------------
