@@ -98,6 +98,8 @@ class RunPlan:
     delay and loss on the links then act as on a vehicle."""
     serve_extra: tuple[str, ...] = ()
     """More serve flags (e.g. ``--fault …``)."""
+    companion_extra: tuple[str, ...] = ()
+    """More companion flags (e.g. ``--vehicle-clock newest``)."""
     companion_lockstep: bool | None = None
     """The companion's ``--lockstep`` pacing (a core step per new ATTITUDE); None: as the
     SITL's clock (on in lockstep, off in real time)."""
@@ -152,7 +154,7 @@ def _commands(plan: RunPlan, sc: scenario.Scenario,
                  *(("--lockstep",) if (not plan.realtime if plan.companion_lockstep is None
                                        else plan.companion_lockstep) else ()),
                  "--mission-start", repr(plan.mission_start_s),
-                 "--record", str(plan.out / "companion.tlog")]
+                 "--record", str(plan.out / "companion.tlog"), *plan.companion_extra]
     return serve, companion, mport if plan.autopilot == "px4" else 0
 
 
@@ -299,6 +301,7 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
                    progress: TextIO | None = sys.stderr, realtime: bool = False,
                    chaos: tuple[Any, Any, int] | None = None,
                    serve_extra: Sequence[str] = (),
+                   companion_extra: Sequence[str] = (),
                    companion_lockstep: bool | None = None) -> dict[str, Any]:
     """Run the scenario over sockets; write the outputs (module docstring); return the
     metrics document.
@@ -306,8 +309,9 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
     ``realtime``: serve ``--realtime``, the companion at its fixed rate (see :class:`RunPlan`).
     ``chaos`` = (fwd, back, seed): a :class:`sitl.chaos.ChaosProxy` in this process between
     serve's MAVLink and the companion's (PX4 only), ``fwd`` the telemetry direction, ``back``
-    the companion's; its counts go into the document as ``chaos``. ``serve_extra``: more
-    serve flags (``--fault …``); ``companion_lockstep``: see :class:`RunPlan`."""
+    the companion's; its counts go into the document as ``chaos``. ``serve_extra``,
+    ``companion_extra``: more serve flags (``--fault …``), companion flags
+    (``--vehicle-clock …``); ``companion_lockstep``: see :class:`RunPlan`."""
     if autopilot not in ("px4", "ardupilot"):
         raise ValueError(f"autopilot must be px4 or ardupilot, got {autopilot!r}")
     sc = scenario.load(name_or_path)
@@ -324,6 +328,7 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
                    mission_start_s=mission_start_s, out=out, world_overrides=w_over,
                    core_overrides={k: v for k, v in c_over.items() if k not in sc.params},
                    realtime=realtime, serve_extra=tuple(serve_extra),
+                   companion_extra=tuple(companion_extra),
                    companion_lockstep=companion_lockstep)
     # in real time the SITL's clock runs from its start: give it its first ticks (the world
     # kernel's first call loads its compiled code, ≈ 1 s) before the companion connects, or
