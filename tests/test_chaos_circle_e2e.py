@@ -11,8 +11,9 @@ same time*, side by side: both see the same machine. The circle is the built-in 
 to 30 s (one role switch at 15 s), mission time 0 at 15 s of the SITL's clock.
 
 Pass: both complete the mission; no failsafe fires (no companion HOLD, no SITL failsafe);
-RMS within 20 % of the clean run's — the issue's goal, reported as an expected failure while
-it is not met (the hard bound below only guards against regressions).
+RMS within 20 % of the clean run's — the issue's goal (measured x1.07–1.14; it was x1.3–2.9
+before the companion's ESO ran on its samples' clock and its clock was projected from the
+fastest sample: docs/reliability.md §5).
 
 ``SKYLEASH_SEED=N`` replays other loss/jitter draws; ``SKYLEASH_FAULT_DATA=DIR`` saves both runs'
 trajectories for tools/fault_figures.py.
@@ -39,11 +40,8 @@ MISSION_START_S = 15.0
 DURATION_S = 30.0
 LINK = ChaosConfig(loss=0.2, delay_s=0.001, jitter_s=0.199)
 GOAL = 1.20
-"""The issue's bound on RMS(lossy) / RMS(clean)."""
-GUARD = 5.0
-"""The regression guard: measured 1.91, 2.58, 1.48 and 2.94 (a CI run) for this 30 s circle
-(1.44 for 40 s) on this machine, a real-time run's spread; a divergence, as one setpoint-loss
-run showed (≈ 20×), still fails it. See docs/reliability.md §5."""
+"""The issue's bound on RMS(lossy) / RMS(clean); measured 1.07–1.14 for this 30 s circle on
+this machine (docs/reliability.md §5)."""
 
 
 def short_circle(path: Path) -> Path:
@@ -125,7 +123,4 @@ def test_circle_under_20pct_loss_and_jitter_completes_without_failsafe(tmp_path)
         n = ch[d]["received"]
         assert n > 1000 and abs(ch[d]["loss"] / n - 0.2) < 0.03
         assert ch[d]["delayed"] == ch[d]["forwarded"]
-    assert ratio < GUARD
-    if ratio > GOAL:
-        pytest.xfail(f"issue 9 goal not met: RMS x{ratio:.2f} of the clean run's (goal "
-                     f"x{GOAL}); see docs/reliability.md §5")
+    assert ratio < GOAL, f"RMS x{ratio:.2f} of the clean run's (goal x{GOAL})"
