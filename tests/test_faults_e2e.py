@@ -328,10 +328,11 @@ def test_sensor_faults_noticed_where_visible_never_a_nan_command(tmp_path):
     print("\nholds (t_vehicle, cause, reason):", holds)
     log = clog.read_text()
     # visible: a NaN attitude is rejected, missing position is missing: 0.5 s later, HOLD.
-    # t_vehicle is the newest accepted ATTITUDE's stamp: with attitude rejected it stops at the
-    # last good one (the fault's start) and the reason gives the age; with position missing
-    # the attitude still flows and t_vehicle says when
-    nan = [h for h in holds if abs(h[0] - a["attitude_nan"]) <= 2 * TICK_S]
+    # t_vehicle is the companion's projected autopilot clock (--vehicle-clock projected, the
+    # fixed-rate default): it runs on from the last good ATTITUDE for its 1 s window, so it
+    # says when in both cases; the reason gives the telemetry's age
+    nan = [h for h in holds
+           if 0.5 - TICK_S <= h[0] - a["attitude_nan"] <= 0.5 + 3 * TICK_S + NET_S]
     assert nan and nan[0][1] == "QUAD_LINK_LOST", holds
     age = float(re.search(r"\(([\d.]+) s >", nan[0][2]).group(1))
     assert 0.5 <= age <= 0.5 + TICK_S + NET_S
