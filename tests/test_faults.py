@@ -188,8 +188,10 @@ def test_in_process_lost_telemetry_samples_cost_the_core_nothing():
     samples lost at a fixed-rate companion (each message group — ATTITUDE, LOCAL_POSITION_NED,
     ATTITUDE_TARGET — independently: the core gets that group's previous sample again), in the
     in-process loop on the built-in circle. Measured: RMS 0.127 m with and without (< 2 mm
-    apart; 40 % alike). So the loss's cost over sockets is not the ESO stepping on repeated
-    samples."""
+    apart; 40 % alike). So repeated samples as such cost nothing: what cost over sockets was
+    the jump after them — several periods in one tick, as a late sample newer than the held
+    one brings, which a lockstep loop never produces — and the stalling mission clock
+    (docs/reliability.md §5; fixed: the ESO on its samples' clock, the projected clock)."""
     from companion import scenario
     from sitl import experiments, loop
 

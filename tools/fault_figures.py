@@ -58,7 +58,7 @@ def circle_chaos(doc: dict[str, Any], out: Path) -> Path:
     ax1.set_xlabel("mission time [s]")
     ax1.set_ylabel("leader–follower distance error [m]")
     ax1.set_title("error over time (eq. 49 integrand)")
-    ax1.legend(fontsize=8, loc="upper center")
+    ax1.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.38, 1.0))
     ch = doc["lossy"].get("chaos") or {}
     if ch:
         fig.suptitle(f"30 s circle in real time, MAVLink through the chaos proxy (seed "
