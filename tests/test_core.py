@@ -441,9 +441,11 @@ def test_resequenced_eso_in_order_is_the_per_tick_eso_and_late_samples_find_thei
             naive_u = un
     assert log.late > 50 and log.post[-1][0] == 20 * (len(ticks) - 1)
     err = np.abs(log.post[-1][1][12:] - xh[0, 12:]).max()
+    naive_err = np.abs(naive_x[0, 12:] - xh[0, 12:]).max()
     print(f"late {log.late}; resequenced vs in-order {err:.2e} N, the newest-sample ESO "
-          f"{np.abs(naive_x[0, 12:] - xh[0, 12:]).max():.3f} N off")
-    assert err < 0.05 and np.allclose(log.post[-1][1][12:], f[0], rtol=0.02)
+          f"{naive_err:.3f} N off")   # measured 4.4e-04 N vs 0.045 N
+    assert err < 0.005 and naive_err > 20 * err
+    assert np.allclose(log.post[-1][1][12:], f[0], rtol=0.02)
     # window 0 is off: the core steps on the tick's sample as without samples
     assert eso.EsoParams(resequence_window_s=0.0).resequence_window_s == 0.0
     with pytest.raises(ParameterError):
