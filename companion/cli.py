@@ -24,6 +24,17 @@ CMD_VEL_TYPES = {"twist": "geometry_msgs/msg/Twist",
                  "twist_stamped": "geometry_msgs/msg/TwistStamped"}
 
 
+def non_negative_number(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= v < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return v
+
+
 def positive_number(text: str) -> float:
     """argparse type: a finite number > 0 (shared by the companion's subcommands)."""
     try:
@@ -103,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true",
                    help="answer every telemetry tick as soon as it arrives (SITL lockstep) "
                    "instead of ticking on the wall clock")
+    p.add_argument("--lockstep-spin", type=non_negative_number, default=3.0, metavar="MS",
+                   help="with --lockstep: poll for the next tick's telemetry this long [ms] "
+                   "before sleeping (0: sleep at once; default 3)")
     p.add_argument("--vehicle-clock", choices=("newest", "projected"), default=None,
                    help="the autopilot's clock as the companion reads it: the newest "
                    "ATTITUDE stamp, or that clock carried on by the wall clock from the "
@@ -228,6 +242,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         sup = Supervisor(sup_cfg, now=0.0)
         rt = Runtime(mav, rover, core, m, role_source, sup,
                      RuntimeConfig(rate_hz=args.rate, lockstep=args.lockstep,
+                                   lockstep_spin_s=args.lockstep_spin / 1000.0,
                                    duration_s=args.duration, takeoff_alt_m=args.takeoff,
                                    origin_enu_m=args.origin,
                                    mission_start_s=args.mission_start,

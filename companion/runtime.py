@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import selectors
 import statistics
 import time
@@ -84,6 +85,13 @@ class RoleSource(Protocol):
 class RuntimeConfig:
     rate_hz: float = 50.0
     lockstep: bool = False
+    lockstep_spin_s: float = 0.003
+    """Lockstep: poll the MAVLink socket this long [s] for the next tick's telemetry before
+    sleeping in ``select`` (``--lockstep-spin``; 0: sleep at once). Waking from a sleep costs
+    a wake-up and a cold CPU every tick: the core step measures 95 µs back to back, 294 µs
+    with a 2.5 ms sleep between steps, 130 µs with a 2.5 ms busy wait. The loop over sockets
+    (SITL spinning too): 9.3-9.9x real time without, 12.8-14.8x with 3 ms
+    (sitl/mavlink_serve.py LOCKSTEP_SPIN_S has the runs). Never at a fixed rate."""
     duration_s: float | None = None
     """Stop after this much of the autopilot's clock since start [s] (None: the mission's end
     or a signal)."""
@@ -603,7 +611,15 @@ class Runtime:
                 now = self.clock()
                 timeout = max(0.0, next_tick - now)
                 if registered is not None:
-                    sel.select(timeout)
+                    spin = min(self.cfg.lockstep_spin_s, timeout) if self.cfg.lockstep else 0.0
+                    if spin > 0.0:   # poll, yielding, then sleep for the rest
+                        until = time.monotonic() + spin
+                        while not sel.select(0.0) and time.monotonic() < until:
+                            os.sched_yield()
+                        if time.monotonic() >= until:
+                            sel.select(max(0.0, next_tick - self.clock()))
+                    else:
+                        sel.select(timeout)
                 else:
                     time.sleep(timeout)
                 now = self.clock()

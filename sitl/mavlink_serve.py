@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import logging
+import os
 import selectors
 import signal
 import socket
@@ -58,6 +59,14 @@ LOCKSTEP_REPLY_WAIT_S = 0.02
 """Lockstep: the longest wall-clock wait for a tick's outstanding Zenoh replies [s] (they
 take 0.1–1 ms on loopback; a dead peer costs this once per poll)."""
 MAX_TCP_BACKLOG_BYTES = 1 << 20
+LOCKSTEP_SPIN_S = 0.003
+"""Lockstep: how long to poll for the client's answer without blocking before sleeping in
+``select`` [s] (``--lockstep-spin``). A lockstep wait lasts ~1 ms of wall time; waking from a
+sleep costs the SITL (and the client, which does the same) a wake-up and a cold CPU on every
+tick. Measured on the circle (2 cores, PX4, tools/bench/bench_loop.py): 0 -> 9.3-9.9x real
+time, 1 ms -> 13.0x, 3 ms -> 12.8-14.8x; 3 ms covers a tick's wait with margin and bounds the
+CPU burnt on a client that has stopped. Only while engaged in lockstep; the poll yields
+(sched_yield), so the Zenoh threads run as soon as they have work."""
 
 
 class ExitStatus(enum.Enum):
@@ -251,7 +260,8 @@ class Server:
 
     def __init__(self, host: WorldHost, autopilot: MavlinkAutopilot, endpoints: Sequence[Endpoint],
                  *, tick_dt_s: float = 0.02, lockstep: bool = False, speedup: float = 1.0,
-                 lockstep_timeout_s: float = 1.0, record: BinaryIO | None = None,
+                 lockstep_timeout_s: float = 1.0, lockstep_spin_s: float = LOCKSTEP_SPIN_S,
+                 record: BinaryIO | None = None,
                  tickers: Sequence[Callable[[float], object]] = (),
                  late_tickers: Sequence[Callable[[float], object]] = (),
                  awaiting: Sequence[Callable[[], int]] = (),
@@ -265,6 +275,9 @@ class Server:
         self.lockstep = lockstep
         self.speedup = speedup
         self.lockstep_timeout_s = lockstep_timeout_s
+        if not lockstep_spin_s >= 0.0:
+            raise ValueError("lockstep_spin_s must be >= 0")
+        self.lockstep_spin_s = lockstep_spin_s
         self._record = TlogWriter(record) if record is not None else None
         self._tickers = list(tickers)
         self._late_tickers = list(late_tickers)
@@ -337,9 +350,19 @@ class Server:
                 self._record.write(t_us, raw)
         self.stats.tx += len(raws)
 
-    def _poll(self, timeout: float) -> None:
+    def _poll(self, timeout: float, *, spin_s: float = 0.0) -> None:
+        """Handle what every endpoint has; wait up to ``timeout`` [s] for something, polling
+        without blocking for the first ``spin_s`` of it (:data:`LOCKSTEP_SPIN_S`)."""
         assert self._sel is not None
-        for key, _ in self._sel.select(max(0.0, timeout)):
+        events = self._sel.select(0.0)
+        if not events and timeout > 0.0:
+            until = time.monotonic() + min(spin_s, timeout)
+            while not events and spin_s > 0.0 and time.monotonic() < until:
+                os.sched_yield()
+                events = self._sel.select(0.0)
+            if not events:
+                events = self._sel.select(max(0.0, timeout - min(spin_s, timeout)))
+        for key, _ in events:
             link: _Link = key.data
             for fr in link.readable(key.fileobj):  # type: ignore[arg-type]
                 if self.signing is not None and not self.signing.accept(fr):
@@ -447,7 +470,7 @@ class Server:
                         left = deadline - time.monotonic()
                         if left <= 0:
                             break
-                        self._poll(left)
+                        self._poll(left, spin_s=self.lockstep_spin_s)
                     if self._answered:
                         self._replies_due = True   # awaited by the next _tick_out
                     if not self._answered and not self._stop:

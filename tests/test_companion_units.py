@@ -517,3 +517,16 @@ def test_core_overrides_like_the_loop():
     assert mi.apply_core_overrides(cc.CoreParams(), over) == want
     with pytest.raises(mi.MissionError):
         mi.apply_core_overrides(cc.CoreParams(), {"admittance.nope": 1.0})
+
+
+def test_lockstep_spin_flag_takes_milliseconds_and_refuses_bad_values(capsys):
+    from companion import cli
+
+    p = cli.build_parser()
+    assert p.parse_args(["--lockstep"]).lockstep_spin == 3.0
+    assert p.parse_args(["--lockstep", "--lockstep-spin", "0"]).lockstep_spin == 0.0
+    for bad in ("-1", "nan", "inf", "x"):
+        with pytest.raises(SystemExit) as e:
+            p.parse_args(["--lockstep-spin", bad])
+        assert e.value.code == 2
+        assert "--lockstep-spin" in capsys.readouterr().err

@@ -11,7 +11,11 @@ import sys
 import time
 from typing import Any
 
+from companion.cli import non_negative_number
+
 DEFAULT_ENDPOINTS = ("udpout:127.0.0.1:14540", "udpout:127.0.0.1:14550")
+
+
 
 
 def _xy(text: str, n: int) -> list[float]:
@@ -39,6 +43,9 @@ def add_parser(sub: Any) -> None:
                    help="real-time speed-up factor (also the freewheeling pace in lockstep)")
     p.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
                    help="wall seconds to wait for a lockstep answer before carrying on")
+    p.add_argument("--lockstep-spin", type=non_negative_number, default=3.0, metavar="MS",
+                   help="lockstep: poll for the answer this long [ms] before sleeping "
+                   "(0: sleep at once; default 3, sitl/mavlink_serve.py LOCKSTEP_SPIN_S)")
     p.add_argument("--tick", type=float, default=0.02, metavar="S",
                    help="control tick [s] (a multiple of the 4 ms physics step)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
@@ -228,6 +235,7 @@ def _serve(args: argparse.Namespace, host: Any, ap: Any, endpoints: Any, record:
 
     server = Server(host, ap, endpoints, tick_dt_s=args.tick, lockstep=args.lockstep,
                     speedup=args.speedup, lockstep_timeout_s=args.lockstep_timeout,
+                    lockstep_spin_s=args.lockstep_spin / 1000.0,
                     record=record, tickers=tickers, late_tickers=late_tickers, awaiting=awaiting,
                     preparers=preparers, signing=args.signing)
     try:
