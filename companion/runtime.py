@@ -370,7 +370,8 @@ class Runtime:
         send_quad = new_telemetry or not self.cfg.lockstep
         self._outputs(d, now, send_quad)
         if d.state is sv.State.ACTIVE and self.mission_t_s >= self.mission.duration_s \
-                and not self.stop_requested and not self._mission_done:
+                and self._reported_mission_end() and not self.stop_requested \
+                and not self._mission_done:
             self.stop_reason = "mission complete"
             if self.sup.config.land_at_end:   # the supervisor lands, then stops
                 self._mission_done = True
@@ -383,6 +384,17 @@ class Runtime:
             self._last_status = now
             self._status(now, obs)
         return d
+
+    def _reported_mission_end(self) -> bool:
+        """The autopilot's own reports (the newest ATTITUDE stamp) have reached the mission's
+        end too. The projected clock (fixed rate) runs ahead of the newest sample by the link's
+        delay, up to 200 ms under jitter: the mission then ends when the vehicle says it has,
+        not before its last samples are in (its setpoints carry the newest stamp)."""
+        att = self.mav.cache.attitude
+        if self.cfg.mission_start_s is None or att is None:
+            return True
+        return att.time_boot_ms / 1000.0 - self.cfg.mission_start_s >= \
+            self.mission.duration_s - 1e-9
 
     def _on_transition(self, t: sv.Transition, obs: sv.Observation, now: float) -> None:
         level = logging.WARNING if t.dst in (sv.State.HOLD, sv.State.STOPPED) else logging.INFO

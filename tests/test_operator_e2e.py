@@ -34,7 +34,9 @@ pytestmark = pytest.mark.e2e
 ROOT = Path(__file__).resolve().parents[1]
 TICK_S = 0.02
 MISSION_START = 8.0
-DURATION = 34.0
+DURATION = 150.0
+"""Long enough for the test's 2 s of wall time between the two commands at any lockstep speed
+seen (2.5x on a loaded machine: 5 s simulated; 15x idle: 30 s; room up to ~40x)."""
 HANDOVER_MAX_S = 0.5
 """Command applied → new leader, simulated time: R plus three deliveries, 80–240 ms seen; the
 rover's replies cross Zenoh in wall time while the lockstep world runs on, so a loaded
@@ -86,7 +88,7 @@ def garbage_query(endpoint: str) -> op.OperatorReply | None:
     return None
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(240)
 def test_operator_hands_the_lead_to_the_rover_and_back(tmp_path):
     scen = tmp_path / "scen.toml"
     scen.write_text(SCENARIO)
@@ -112,10 +114,10 @@ def test_operator_hands_the_lead_to_the_rover_and_back(tmp_path):
         assert to_rover.returncode == 0, (to_rover.stdout, to_rover.stderr)
         wait_log(slog, r"event=role side=rover role=lead", 30, cp)
         wait_log(clog, r"event=role side=quad role=follow", 30, cp)
-        time.sleep(2.0)   # the rover leads for a while (≈ 5 s simulated)
+        time.sleep(2.0)   # the rover leads for a while (5-30 s simulated: the loop's speed)
         back = role_cmd("clear", cep)
         assert back.returncode == 0, (back.stdout, back.stderr)
-        assert cp.wait(90) == 0
+        assert cp.wait(150) == 0
         wall = time.monotonic() - wall0
         assert sp.poll() is None, "serve died"
     ctext, stext = clog.read_text(), slog.read_text()
