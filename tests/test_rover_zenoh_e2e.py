@@ -14,6 +14,7 @@ the message counts of a run of known simulated length (50 Hz odom, 10 Hz range).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import signal
@@ -23,7 +24,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -323,12 +326,10 @@ def test_record_writes_a_readable_rosbag2(tmp_path):
         assert last_t == round(duration_s * 1e9)
 
 
-@pytest.mark.timeout(30)
-def test_lockstep_node_on_a_shared_session_stops_exactly_on_the_deadline():
-    """The serve integration path, in process: a RoverNode on a session the caller owns,
-    ticked with a manual simulated clock (lockstep).  Over real sockets the wheel command goes
-    to zero exactly 0.5 s (simulated) after the tick that took in the last command, and
-    closing the node leaves the caller's session open."""
+@contextlib.contextmanager
+def _lockstep_node() -> Iterator[tuple[Any, Any, zenoh.Session, zenoh.Session]]:
+    """A RoverNode on a session the caller owns (the serve integration path, in process),
+    a plain client session connected to it; (host, node, client, shared), closed after."""
     from companion import zenoh_config
     from companion.core.params import WorldParams
     from sitl.host import WorldHost
@@ -343,6 +344,20 @@ def test_lockstep_node_on_a_shared_session_stops_exactly_on_the_deadline():
     try:
         node = RoverNode(host, shared).open()
         client = plain_session(endpoint)
+        yield host, node, client, shared
+    finally:
+        if client is not None:
+            client.close()
+        shared.close()
+
+
+@pytest.mark.timeout(30)
+def test_lockstep_node_on_a_shared_session_stops_exactly_on_the_deadline():
+    """The serve integration path, in process: a RoverNode on a session the caller owns,
+    ticked with a manual simulated clock (lockstep).  Over real sockets the wheel command goes
+    to zero exactly 0.5 s (simulated) after the tick that took in the last command, and
+    closing the node leaves the caller's session open."""
+    with _lockstep_node() as (host, node, client, shared):
         odom = Inbox(client, "odom", ODOM)
         pub = client.declare_publisher("cmd_vel")
         t, k = 0.0, 0
@@ -373,10 +388,6 @@ def test_lockstep_node_on_a_shared_session_stops_exactly_on_the_deadline():
         assert node.session is None
         shared.put("still/open", b"x")   # the caller's session survives the node
         assert node.accepted >= 1 and node.rejected == {}
-    finally:
-        if client is not None:
-            client.close()
-        shared.close()
 
 
 @pytest.mark.timeout(30)
@@ -384,20 +395,7 @@ def test_lockstep_node_awaits_the_cmd_vel_of_a_commander_that_answers_every_tick
     """awaiting_cmd_vel (the serve loop's wait before the next tick): 0 until a commander has
     sent a cmd_vel every tick, then 1 until the tick's command has come, and 0 again for a
     tick without one (a commander that stopped is not waited for)."""
-    from companion import zenoh_config
-    from companion.core.params import WorldParams
-    from sitl.host import WorldHost
-    from sitl.rover_node import RoverNode
-
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    conf = zenoh_config.build_config(zenoh_config.ZenohOptions(listen=(endpoint,)), [])
-    host = WorldHost(WorldParams(), np.array([0.0, 0.0, 6.2]), np.zeros(3))
-    shared = zenoh.open(conf)
-    client = None
-    try:
-        node = RoverNode(host, shared).open()
-        client = plain_session(endpoint)
+    with _lockstep_node() as (host, node, client, _shared):
         pub = client.declare_publisher("cmd_vel")
 
         def arrived(within_s: float = 2.0) -> bool:
@@ -423,7 +421,4 @@ def test_lockstep_node_awaits_the_cmd_vel_of_a_commander_that_answers_every_tick
         assert node.awaiting_cmd_vel() == 1           # the next tick's has not come yet
         node.tick(t)                                  # a tick without one
         assert node.awaiting_cmd_vel() == 0           # ... then it is not waited for
-    finally:
-        if client is not None:
-            client.close()
-        shared.close()
+
