@@ -421,4 +421,3 @@ def test_lockstep_node_awaits_the_cmd_vel_of_a_commander_that_answers_every_tick
         assert node.awaiting_cmd_vel() == 1           # the next tick's has not come yet
         node.tick(t)                                  # a tick without one
         assert node.awaiting_cmd_vel() == 0           # ... then it is not waited for
-
