@@ -530,3 +530,25 @@ def test_lockstep_spin_flag_takes_milliseconds_and_refuses_bad_values(capsys):
             p.parse_args(["--lockstep-spin", bad])
         assert e.value.code == 2
         assert "--lockstep-spin" in capsys.readouterr().err
+
+
+def test_mission_end_waits_for_the_autopilots_own_report():
+    """The mission completes on the projected clock only once the newest ATTITUDE stamp has
+    reached its end too (a CI run stopped 200 ms early under jitter, before its last
+    setpoints); without --mission-start the mission clock is the companion's own."""
+    from types import SimpleNamespace
+
+    from companion.mavlink_state import Attitude
+    from companion.runtime import Runtime
+
+    def rt(stamp_ms, start):
+        att = None if stamp_ms is None else Attitude(stamp_ms, (0.0, 0.0, 0.0), (0.0,) * 3, 0.0)
+        return SimpleNamespace(mav=SimpleNamespace(cache=SimpleNamespace(attitude=att)),
+                               cfg=SimpleNamespace(mission_start_s=start),
+                               mission=SimpleNamespace(duration_s=30.0))
+
+    assert not Runtime._reported_mission_end(rt(44_840, 15.0))   # the newest lags: fly on
+    assert Runtime._reported_mission_end(rt(45_000, 15.0))
+    assert Runtime._reported_mission_end(rt(45_020, 15.0))
+    assert Runtime._reported_mission_end(rt(1_000, None))
+    assert Runtime._reported_mission_end(rt(None, 15.0))
