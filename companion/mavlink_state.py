@@ -264,11 +264,10 @@ def quad_telemetry(att: Attitude, pos: LocalPosition, thrust_norm: float,
     n, e, d = pos.pos_ned_m
     vn, ve, vd = pos.vel_ned_m_s
     ox, oy, oz = origin_enu_m
-    return QuadTelemetry(att_rad=np.array([[phi, theta, psi]]),
-                         rates_rad_s=np.array([[p, -q, -r]], dtype=float),
-                         pos_m=np.array([[e + ox, n + oy, -d + oz]], dtype=float),
-                         vel_m_s=np.array([[ve, vn, -vd]], dtype=float),
-                         thrust_norm=np.array([float(thrust_norm)]))
+    rows = np.array([[phi, theta, psi], [p, -q, -r], [e + ox, n + oy, -d + oz], [ve, vn, -vd]],
+                    dtype=float)   # one array, four (1, 3) views
+    return QuadTelemetry(att_rad=rows[0:1], rates_rad_s=rows[1:2], pos_m=rows[2:3],
+                         vel_m_s=rows[3:4], thrust_norm=np.array([float(thrust_norm)]))
 
 
 def eso_samples(entries: Any, origin_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)

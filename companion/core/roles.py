@@ -12,6 +12,7 @@ Negotiating a change between the two vehicles (leases, epochs) is the arbiter's 
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Sequence
 
 import numpy as np
@@ -26,7 +27,7 @@ def scheduled_role(t_s: float, switch_times_s: Sequence[float], initial: int,
                    batch: int) -> Roles:
     """The role at ``t_s`` [s] for a schedule starting with ``initial`` and flipping at each of
     ``switch_times_s`` (sorted, [s]); ``(batch,)``."""
-    flips = int(np.searchsorted(np.asarray(switch_times_s, dtype=float), t_s, side="right"))
+    flips = bisect.bisect_right(switch_times_s, t_s)   # = np.searchsorted(..., side="right")
     role = initial if flips % 2 == 0 else 1 - initial
     return np.full(batch, role, dtype=np.int64)
 
