@@ -257,17 +257,26 @@ def quad_telemetry(att: Attitude, pos: LocalPosition, thrust_norm: float,
     autopilot's local origin (its home) is in the shared ENU frame of the scenario and the
     rover's odometry [m].
     """
-    phi, theta, psi = attitude.euler_ned_frd_to_enu_flu(*att.rpy_ned_frd_rad)
-    # the axis maps of protocols.frames on plain floats (one array each, not four numpy
-    # calls): FRD (p, q, r) -> FLU (p, -q, -r); NED (n, e, d) -> ENU (e, n, -d)
-    p, q, r = att.rates_frd_rad_s
-    n, e, d = pos.pos_ned_m
-    vn, ve, vd = pos.vel_ned_m_s
-    ox, oy, oz = origin_enu_m
-    rows = np.array([[phi, theta, psi], [p, -q, -r], [e + ox, n + oy, -d + oz], [ve, vn, -vd]],
+    rows = np.array([*_attitude_enu_flu(att.rpy_ned_frd_rad, att.rates_frd_rad_s),
+                     *_position_enu(pos.pos_ned_m, pos.vel_ned_m_s, origin_enu_m)],
                     dtype=float)   # one array, four (1, 3) views
     return QuadTelemetry(att_rad=rows[0:1], rates_rad_s=rows[1:2], pos_m=rows[2:3],
                          vel_m_s=rows[3:4], thrust_norm=np.array([float(thrust_norm)]))
+
+
+def _attitude_enu_flu(rpy_ned_frd: tuple[float, ...], rates_frd: tuple[float, ...]
+                      ) -> tuple[frames.Vec3, frames.Vec3]:
+    """ATTITUDE's angles and body rates as (Φ Θ Ψ of FLU in ENU, rates FLU)."""
+    return (attitude.euler_ned_frd_to_enu_flu(rpy_ned_frd[0], rpy_ned_frd[1], rpy_ned_frd[2]),
+            frames.frd_to_flu_xyz((rates_frd[0], rates_frd[1], rates_frd[2])))
+
+
+def _position_enu(pos_ned: tuple[float, ...], vel_ned: tuple[float, ...],
+                  origin_enu_m: tuple[float, float, float]) -> tuple[frames.Vec3, frames.Vec3]:
+    """LOCAL_POSITION_NED as (position ENU + ``origin_enu_m``, velocity ENU)."""
+    e, n, u = frames.ned_to_enu_xyz((pos_ned[0], pos_ned[1], pos_ned[2]))
+    ox, oy, oz = origin_enu_m
+    return (e + ox, n + oy, u + oz), frames.ned_to_enu_xyz((vel_ned[0], vel_ned[1], vel_ned[2]))
 
 
 def eso_samples(entries: Any, origin_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -278,13 +287,11 @@ def eso_samples(entries: Any, origin_enu_m: tuple[float, float, float] = (0.0, 0
     out = []
     for kind, stamp, v in entries:
         if kind == "attitude":
-            phi, theta, psi = attitude.euler_ned_frd_to_enu_flu(v[0], v[1], v[2])
-            rates = frames.frd_to_flu(np.asarray(v[3:6]))
-            vals = np.array([phi, theta, psi, rates[0], rates[1], rates[2]])
+            angles, rates = _attitude_enu_flu(v[0:3], v[3:6])
+            vals = np.array([*angles, *rates])
         elif kind == "position":
-            vals = np.concatenate([
-                frames.ned_to_enu(np.asarray(v[0:3])) + np.asarray(origin_enu_m),
-                frames.ned_to_enu(np.asarray(v[3:6]))])
+            p, vel = _position_enu(v[0:3], v[3:6], origin_enu_m)
+            vals = np.array([*p, *vel])
         else:
             vals = np.array([v[0]])
         out.append(Sample(stamp, kind, vals))
@@ -297,8 +304,8 @@ def enu_setpoint_to_ned(sp_enu: Any, origin_enu_m: tuple[float, float, float] = 
     autopilot's local origin, velocity NED, yaw NED) for SET_POSITION_TARGET_LOCAL_NED."""
     x, y, z, vx, vy, vz, yaw_enu = np.asarray(sp_enu, dtype=float).reshape(7).tolist()
     ox, oy, oz = origin_enu_m
-    # ENU -> NED (frames.enu_to_ned): (north, east, down) = (y, x, -z), on plain floats
-    return ((y - oy, x - ox, -(z - oz)), (vy, vx, -vz), float(frames.yaw_enu_to_ned(yaw_enu)))
+    return (frames.enu_to_ned_xyz((x - ox, y - oy, z - oz)), frames.enu_to_ned_xyz((vx, vy, vz)),
+            float(frames.yaw_enu_to_ned(yaw_enu)))
 
 
 __all__ = ["Attitude", "Heartbeat", "LocalPosition", "TelemetryCache", "enu_setpoint_to_ned",

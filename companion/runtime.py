@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import os
 import selectors
 import statistics
 import time
@@ -43,6 +42,7 @@ from companion import supervisor as sv
 from companion.core import core as cc
 from companion.core import eso, roles
 from companion.core.telemetry import RoverOdometry
+from companion.lockstep import select_spinning
 from companion.mavlink_link import MavlinkLink, control_mode_name, takeoff_steps
 from companion.mavlink_state import (
     LANDED_STATE_IN_AIR,
@@ -248,14 +248,13 @@ class Runtime:
         return np.array([p[0], p[1], p[2], yaw])
 
     def _enu_position(self) -> tuple[float, float, float] | None:
-        """The quad's current position ENU (scenario frame) [m], or None (plain floats: NED
-        (n, e, d) is ENU (e, n, -d), plus the origin)."""
+        """The quad's current position ENU (scenario frame) [m], or None."""
         c = self.mav.cache
         if c.local_position is None or c.attitude is None:
             return None
-        n, e, d = c.local_position.pos_ned_m
+        e, n, u = frames.ned_to_enu_xyz(c.local_position.pos_ned_m)
         ox, oy, oz = self.cfg.origin_enu_m
-        return (float(e) + ox, float(n) + oy, -float(d) + oz)
+        return (e + ox, n + oy, u + oz)
 
     def observe(self, now: float) -> sv.Observation:
         c = self.mav.cache
@@ -623,15 +622,8 @@ class Runtime:
                 now = self.clock()
                 timeout = max(0.0, next_tick - now)
                 if registered is not None:
-                    spin = min(self.cfg.lockstep_spin_s, timeout) if self.cfg.lockstep else 0.0
-                    if spin > 0.0:   # poll, yielding, then sleep for the rest
-                        until = time.monotonic() + spin
-                        while not sel.select(0.0) and time.monotonic() < until:
-                            os.sched_yield()
-                        if time.monotonic() >= until:
-                            sel.select(max(0.0, next_tick - self.clock()))
-                    else:
-                        sel.select(timeout)
+                    select_spinning(sel, timeout,
+                                    self.cfg.lockstep_spin_s if self.cfg.lockstep else 0.0)
                 else:
                     time.sleep(timeout)
                 now = self.clock()

@@ -136,6 +136,28 @@ def frd_to_flu(v_frd: ArrayLike) -> FloatArray:
     return out
 
 
+Vec3 = tuple[float, float, float]
+
+
+def ned_to_enu_xyz(v_ned: Vec3) -> Vec3:
+    """:func:`ned_to_enu` on one vector of Python floats (the per-tick conversions at the
+    MAVLink boundary, without numpy): ``(n, e, d) -> (e, n, -d)``."""
+    n, e, d = v_ned
+    return (e, n, -d)
+
+
+def enu_to_ned_xyz(v_enu: Vec3) -> Vec3:
+    """:func:`enu_to_ned` on one vector of Python floats: ``(e, n, u) -> (n, e, -u)``."""
+    e, n, u = v_enu
+    return (n, e, -u)
+
+
+def frd_to_flu_xyz(v_frd: Vec3) -> Vec3:
+    """:func:`frd_to_flu` on one vector of Python floats: ``(x, y, z) -> (x, -y, -z)``."""
+    x, y, z = v_frd
+    return (x, -y, -z)
+
+
 @overload
 def wrap_pi(angle_rad: float) -> float: ...
 @overload

@@ -34,7 +34,6 @@ from __future__ import annotations
 import dataclasses
 import enum
 import logging
-import os
 import selectors
 import signal
 import socket
@@ -42,6 +41,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, BinaryIO
 
+from companion.lockstep import select_spinning
 from protocols import gate
 from protocols.mavlink import urls
 from protocols.mavlink.codec import Codec, Frame
@@ -354,15 +354,7 @@ class Server:
         """Handle what every endpoint has; wait up to ``timeout`` [s] for something, polling
         without blocking for the first ``spin_s`` of it (:data:`LOCKSTEP_SPIN_S`)."""
         assert self._sel is not None
-        events = self._sel.select(0.0)
-        if not events and timeout > 0.0:
-            until = time.monotonic() + min(spin_s, timeout)
-            while not events and spin_s > 0.0 and time.monotonic() < until:
-                os.sched_yield()
-                events = self._sel.select(0.0)
-            if not events:
-                events = self._sel.select(max(0.0, timeout - min(spin_s, timeout)))
-        for key, _ in events:
+        for key, _ in select_spinning(self._sel, timeout, spin_s):
             link: _Link = key.data
             for fr in link.readable(key.fileobj):  # type: ignore[arg-type]
                 if self.signing is not None and not self.signing.accept(fr):

@@ -466,10 +466,7 @@ class RoverCore:
     def tick(self, now_s: float) -> list[Outgoing]:
         """One control tick at simulated time ``now_s`` [s]: choose and write the wheel
         command to ``host.rover_cmd``, and return what to publish (and record)."""
-        _, odom = self.host.telemetry()
-        xy = np.asarray(odom.pos_m, float).reshape(-1)[:2]
-        yaw = float(np.asarray(odom.yaw_rad).reshape(-1)[0])
-        speed = float(np.asarray(odom.speed_m_s).reshape(-1)[0])
+        odom, xy, yaw, speed = self._sensed()
         override = self._leader_override
         hold = False
         if self.participant is not None:
@@ -525,16 +522,20 @@ class RoverCore:
         tick publishes it unchanged; nothing happens if it is not due or the tick is another."""
         if now_s < self._odom_due - _EPS_S:
             return
-        _, odom = self.host.telemetry()
-        xy = np.asarray(odom.pos_m, float).reshape(-1)[:2]
-        yaw = float(np.asarray(odom.yaw_rad).reshape(-1)[0])
-        speed = float(np.asarray(odom.speed_m_s).reshape(-1)[0])
+        _, xy, yaw, speed = self._sensed()
         before = self._prev_yaw
         sample = self._odometry(now_s, self.stamp_ns(now_s), xy, yaw, speed)
         self._prepared = (now_s, sample, self._prev_yaw)
         self._prev_yaw = before   # the tick that publishes it moves the yaw-rate state on
 
     _prepared: tuple[float, Outgoing, tuple[float, float] | None] | None = None
+
+    def _sensed(self) -> tuple[Any, np.ndarray, float, float]:
+        """The host's rover odometry now: (sample, position xy [m], yaw [rad], speed [m/s])."""
+        _, odom = self.host.telemetry()
+        return (odom, np.asarray(odom.pos_m, float).reshape(-1)[:2],
+                float(np.asarray(odom.yaw_rad).reshape(-1)[0]),
+                float(np.asarray(odom.speed_m_s).reshape(-1)[0]))
 
     def _odometry(self, now_s: float, stamp: int, xy: np.ndarray, yaw: float,
                   speed: float) -> Outgoing:

@@ -16,8 +16,6 @@ from companion.cli import non_negative_number
 DEFAULT_ENDPOINTS = ("udpout:127.0.0.1:14540", "udpout:127.0.0.1:14550")
 
 
-
-
 def _xy(text: str, n: int) -> list[float]:
     vals = [float(v) for v in text.split(",")]
     if len(vals) != n:

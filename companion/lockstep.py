@@ -1,0 +1,36 @@
+"""Waiting for a lockstep peer: poll before sleeping.
+
+A lockstep exchange waits ~1 ms of wall time for the peer's answer, every tick. Sleeping in
+``select`` for it costs a wake-up and a cold CPU each time (the core step: 95 µs back to back,
+294 µs after a 2.5 ms sleep, 130 µs after a busy wait), so both ends of the SITL loop -- the
+companion (``--lockstep-spin``) and ``skyleash-sitl serve`` (``--lockstep-spin``) -- poll for
+a bounded time first, yielding the CPU at each poll, then sleep for the rest.
+"""
+
+from __future__ import annotations
+
+import os
+import selectors
+import time
+from typing import Any
+
+
+def select_spinning(sel: selectors.BaseSelector, timeout_s: float,
+                    spin_s: float) -> list[tuple[selectors.SelectorKey, Any]]:
+    """``sel.select(timeout_s)``, polling without blocking for the first ``spin_s`` [s] of it
+    (``os.sched_yield`` between polls, so other runnable threads -- Zenoh's -- go first);
+    ``spin_s`` = 0: the plain select."""
+    events = sel.select(0.0)
+    if events or timeout_s <= 0.0:
+        return events
+    spin = min(max(spin_s, 0.0), timeout_s)
+    until = time.monotonic() + spin
+    while spin > 0.0 and time.monotonic() < until:
+        os.sched_yield()
+        events = sel.select(0.0)
+        if events:
+            return events
+    return sel.select(timeout_s - spin)
+
+
+__all__ = ["select_spinning"]
