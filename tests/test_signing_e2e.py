@@ -62,8 +62,11 @@ def test_signed_pair_flies_and_a_keyless_companion_gets_no_setpoint_accepted(tmp
         args = companion_args(f"udpin:127.0.0.1:{mport}", zport, free_port(socket.SOCK_STREAM),
                               scen, c2tlog)
         with process(args, c2log) as cp:
-            wait_log(slog, r"SITL: signing refused unsigned SET_POSITION_TARGET_LOCAL_NED", 30,
-                     cp)
+            # streaming its setpoints, and refused: the SITL's refusal line is rate-limited per
+            # verdict and names the first refused message of each second, which can lock onto
+            # the 1 Hz HEARTBEAT; the setpoints themselves are counted from the tlogs below
+            wait_log(c2log, r"to=STREAMING", 30, cp)
+            wait_log(slog, r"SITL: signing refused unsigned", 30, cp)
             time.sleep(3.0)
         assert sp.poll() is None, "serve died"
         stop(sp)   # SIGTERM: serve logs its summary
