@@ -185,6 +185,8 @@ class ArbiterLink:
         self._cap = capacity
         self._qbl: Any = None
         self._op_qbl: Any = None
+        self._taken: list[Any] = []
+        self._op_taken: list[Any] = []
         self.dropped = 0
 
     def open(self, session: zenoh.Session) -> ArbiterLink:
@@ -206,12 +208,24 @@ class ArbiterLink:
                     log.debug("ignored during close: %s", e)
                 setattr(self, name, None)
 
+    def take(self) -> bool:
+        """Take in (unanswered) the queries received so far; True if any taken in waits."""
+        for qbl, taken in ((self._qbl, self._taken), (self._op_qbl, self._op_taken)):
+            if qbl is not None:
+                while (q := qbl.try_recv()) is not None:
+                    taken.append(q)
+        return bool(self._taken or self._op_taken)
+
     def poll(self, now: float | None) -> None:
         """Answer every query received so far (``now``: read after they arrived; None: no
         clock yet, drop them unanswered)."""
-        if self._qbl is None:
-            return
-        while (q := self._qbl.try_recv()) is not None:
+        self.take()
+        self.answer_taken(now)
+
+    def answer_taken(self, now: float | None) -> None:
+        """Answer the queries :meth:`take` took in (``now`` as for :meth:`poll`)."""
+        taken, self._taken = self._taken, []
+        for q in taken:
             try:
                 payload = q.payload
                 if payload is None or now is None:
@@ -221,11 +235,10 @@ class ArbiterLink:
                     q.reply(self.key, b)
             finally:
                 q.drop()   # finalize: the querier's get completes now
-        if self._op_qbl is None:
-            return
         # operator requests: each gets one reply, also before the clock starts (refused) and
         # for garbage (malformed, with the reason), so the operator's client never guesses
-        while (q := self._op_qbl.try_recv()) is not None:
+        taken, self._op_taken = self._op_taken, []
+        for q in taken:
             try:
                 payload = q.payload
                 reply = self.host.operator(b"" if payload is None else payload.to_bytes(), now)
@@ -243,6 +256,18 @@ class ArbiterRoles:
     def __init__(self, host: ArbiterHost, link: ArbiterLink | None,
                  clock: Callable[[], float | None]) -> None:
         self.host, self.link, self.clock = host, link, clock
+
+    def take_queries(self) -> bool:
+        """Take in the queries received so far, unanswered; True if any waits (the lockstep
+        runtime's spin asks this: it answers them at once, see :meth:`answer_queries`)."""
+        return self.link is not None and self.link.take()
+
+    def answer_queries(self) -> None:
+        """Answer every query received so far, between ticks (lockstep: the SITL holds a
+        tick's MAVLink burst until the rover's polls sent before it are answered, so they
+        take effect in that tick whatever the wall-clock speed)."""
+        if self.link is not None:
+            self.link.poll(self.clock())
 
     def role(self, mission_t_s: float, rover: RoverOdometry | None) -> int | None:
         now = self.clock()

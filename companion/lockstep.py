@@ -12,14 +12,17 @@ from __future__ import annotations
 import os
 import selectors
 import time
+from collections.abc import Callable
 from typing import Any
 
 
-def select_spinning(sel: selectors.BaseSelector, timeout_s: float,
-                    spin_s: float) -> list[tuple[selectors.SelectorKey, Any]]:
+def select_spinning(sel: selectors.BaseSelector, timeout_s: float, spin_s: float,
+                    ready: Callable[[], bool] | None = None
+                    ) -> list[tuple[selectors.SelectorKey, Any]]:
     """``sel.select(timeout_s)``, polling without blocking for the first ``spin_s`` [s] of it
     (``os.sched_yield`` between polls, so other runnable threads -- Zenoh's -- go first);
-    ``spin_s`` = 0: the plain select."""
+    ``spin_s`` = 0: the plain select. ``ready``: also asked at each poll of the spin; True
+    ends the wait (with no events): something outside the selector -- a Zenoh ring -- is in."""
     events = sel.select(0.0)
     if events or timeout_s <= 0.0:
         return events
@@ -28,7 +31,7 @@ def select_spinning(sel: selectors.BaseSelector, timeout_s: float,
     while spin > 0.0 and time.monotonic() < until:
         os.sched_yield()
         events = sel.select(0.0)
-        if events:
+        if events or (ready is not None and ready()):
             return events
     return sel.select(timeout_s - spin)
 

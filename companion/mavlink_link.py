@@ -247,7 +247,7 @@ class MavlinkLink:
                 n += 1
                 self._on_frame(fr, now)
             elif fr.reason is BadReason.NOT_DECODED and self._tlog is not None:
-                self._tlog.write(int(time.time() * 1e6), fr.raw)   # recorded, unused
+                self._tlog.write_frame(int(time.time() * 1e6), fr.raw)   # recorded, unused
         return n
 
     # -- receive ----------------------------------------------------------------------------
@@ -295,7 +295,7 @@ class MavlinkLink:
         if self.signing is not None and not self.signing.accept(fr):
             return   # refused (counted and logged there); not recorded, not acted on
         if self._tlog is not None:
-            self._tlog.write(int(time.time() * 1e6), fr.raw)
+            self._tlog.write_frame(int(time.time() * 1e6), fr.raw)
         msg = fr.msg
         self.cache.receive(msg, fr.header.sysid, fr.header.compid, now)
         if fr.header.sysid == self.target_system and self.commands.receive(msg, now):
@@ -331,7 +331,7 @@ class MavlinkLink:
         if self.signing is not None:
             raw = self.signing.sign(raw)
         if self._tlog is not None:
-            self._tlog.write(int(time.time() * 1e6), raw)
+            self._tlog.write_frame(int(time.time() * 1e6), raw)
         if self._memory is not None:
             self._memory.append(raw)
             self.tx += 1

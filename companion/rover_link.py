@@ -17,6 +17,7 @@ so a token that existed before we subscribed counts as present.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import hashlib
 import logging
@@ -60,6 +61,8 @@ class RoverLink:
         self._seq = 0
         self._gid = b"\0" * 16
         self.odom: OdomSample | None = None
+        self.recent: collections.deque[OdomSample] = collections.deque(maxlen=ring_capacity)
+        """The last decoded odometry samples, oldest first (:meth:`at_stamp`)."""
         self.alive = False
         self.alive_changed_s: float | None = None
         self.rejected: dict[str, int] = {}
@@ -137,6 +140,15 @@ class RoverLink:
                                   yaw_rad=np.array([yaw]),
                                   speed_m_s=np.array([msg.linear_flu_m_s[0]])),
                     msg.stamp_ns, now)
+                self.recent.append(self.odom)
+
+    def at_stamp(self, stamp_ns: int, tolerance_ns: int) -> OdomSample | None:
+        """The newest recent sample stamped within ``tolerance_ns`` of ``stamp_ns`` (the
+        rover's clock) [ns], or None."""
+        for o in reversed(self.recent):
+            if abs(o.stamp_ns - stamp_ns) <= tolerance_ns:
+                return o
+        return None
 
     @property
     def session(self) -> zenoh.Session | None:

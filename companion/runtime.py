@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import selectors
 import statistics
 import time
@@ -53,7 +54,7 @@ from companion.mavlink_state import (
     thrust_from_imu,
 )
 from companion.mission import Mission
-from companion.rover_link import RoverLink
+from companion.rover_link import OdomSample, RoverLink
 from protocols import frames, gate
 from protocols.errors import LocalProtocolError
 from protocols.mavlink.commands import CommandResult
@@ -63,9 +64,12 @@ STOP_GRACE_S = 2.0
 """After STOPPED, keep ticking (rover zero, hold-mode ACK) at most this long [s]."""
 THRUST_MAX_AGE_S = 0.5
 LOCKSTEP_ODOM_WAIT_S = 0.010
-"""Lockstep: longest wall-clock wait for the rover's odometry of the tick [s] (it arrives in
-0.1–0.5 ms on loopback; the bound keeps a stalled rover link from stalling the loop)."""
-LOCKSTEP_POLL_S = 50e-6
+"""Lockstep: longest wall-clock wait for the rover's odometry of the tick [s] (the SITL sends
+it a tick ahead, else it trails the MAVLink burst by 0.1–0.5 ms on loopback; the bound keeps a
+stalled rover link from stalling the loop)."""
+LOCKSTEP_ODOM_MATCH_NS = 500_000
+"""Lockstep: an odometry stamp within this of the tick's ATTITUDE time [ns] is the tick's
+(ATTITUDE's time_boot_ms has 1 ms resolution; ticks are 20 ms apart at 50 Hz)."""
 
 
 class RoleSource(Protocol):
@@ -272,7 +276,8 @@ class Runtime:
             on_ground = int(c.landed_state.value) == LANDED_STATE_ON_GROUND
         else:
             on_ground = not (hb and hb.armed) and alt < 0.3
-        odom = self.rover.odom.odom if self.rover.odom is not None else None
+        sample = self._odom()
+        odom = sample.odom if sample is not None else None
         self._role = self.roles.role(self.mission_t_s, odom)
         role_known = self._role is not None
         vt = self.vehicle_time(now)
@@ -433,7 +438,7 @@ class Runtime:
         if d.quad is sv.QuadOut.CORE and send_quad:
             t0 = time.perf_counter()
             c = self.mav.cache
-            odom = self.rover.odom
+            odom = self._odom()
             if self._role is None and self._gap_sp is not None:   # handover gap: hold
                 self._send_quad(self._gap_sp, now)
                 self._publish_rover(0.0, 0.0, zero=True)
@@ -481,7 +486,7 @@ class Runtime:
         origin = self.cfg.origin_enu_m
         sp = np.asarray(sp_enu, dtype=float).reshape(-1)
         rover_ned = None
-        odom = self.rover.odom
+        odom = self._odom()
         if odom is not None:
             rx, ry = odom.odom.pos_m.reshape(-1)[:2].tolist()
             rover_ned = (ry - origin[1], rx - origin[0], origin[2])
@@ -569,37 +574,42 @@ class Runtime:
         # the hold-mode command (if any) has been answered or given up
         return self.mav.commands.pending() == 0 and now - self._stopped_at >= 0.1
 
-    def _await_odometry(self) -> None:
-        """Lockstep: the tick's ATTITUDE is here; wait (at most :data:`LOCKSTEP_ODOM_WAIT_S`
-        of wall time) for the rover's odometry of the same tick, which comes over Zenoh, the
-        slower path -- so the core sees the quad and the rover at one instant, as in-process.
-        Only while odometry has been arriving once per tick; after one miss the next ticks
-        go on without waiting until it does again."""
-        prev = self.rover.odom.stamp_ns if self.rover.odom is not None else None
-        if prev is None or not self._odom_each_tick:
-            self._odom_each_tick = prev is not None and prev != self._odom_used_ns
-            self._odom_used_ns = prev
-            return
-        deadline = time.monotonic() + LOCKSTEP_ODOM_WAIT_S
-        while True:
-            self.rover.poll(self.clock())
-            cur = self.rover.odom.stamp_ns if self.rover.odom is not None else None
-            if cur is not None and cur != self._odom_used_ns:
-                self._odom_used_ns = cur
-                return
-            if time.monotonic() >= deadline:
-                self._odom_each_tick = False
+    def _await_odometry(self, time_boot_ms: int) -> None:
+        """Lockstep: the tick's ATTITUDE (stamped ``time_boot_ms``) is here; take the rover's
+        odometry of the same instant -- so the core sees the quad and the rover at one
+        instant, as in-process. In lockstep both are stamped on the simulation's clock (the
+        SITL's ``--rover-clock sim``, its default there), so it is the sample stamped at the
+        ATTITUDE's time. The SITL publishes it a tick ahead (``RoverNode.early_odometry``), so
+        it is normally here already; else it is waited for over Zenoh, the slower path (at
+        most :data:`LOCKSTEP_ODOM_WAIT_S` of wall time). Only while the pairing works: after
+        one miss (a stalled link, a rover on another clock) the next ticks take the newest
+        sample without waiting, until a stamp matches again."""
+        target = time_boot_ms * 1_000_000
+        hit = self.rover.at_stamp(target, LOCKSTEP_ODOM_MATCH_NS)
+        if hit is None and self._odom_each_tick and self.rover.odom is not None:
+            deadline = time.monotonic() + LOCKSTEP_ODOM_WAIT_S
+            while hit is None and time.monotonic() < deadline:
+                os.sched_yield()   # Zenoh's receive thread delivers it on this core too
+                self.rover.poll(self.clock())
+                hit = self.rover.at_stamp(target, LOCKSTEP_ODOM_MATCH_NS)
+            if hit is None:
                 self.stats.odom_waits_missed += 1
-                return
-            time.sleep(LOCKSTEP_POLL_S)
+        self._odom_each_tick = hit is not None
+        self._tick_odom = hit
 
     _odom_each_tick = True
+    _tick_odom: OdomSample | None = None
+    """Lockstep: the rover's odometry paired with the tick (:meth:`_await_odometry`)."""
+
+    def _odom(self) -> OdomSample | None:
+        """The rover's odometry for this tick: in lockstep the sample paired with the tick's
+        ATTITUDE, if one was; else the newest."""
+        return self._tick_odom if self._tick_odom is not None else self.rover.odom
     _mission_done = False
     """The mission reached its end and the supervisor is to land (``--land``)."""
     _pre_mission_t: float | None = None
     """Mission time [s] while it is still negative (``--mission-start`` not reached), else
     None."""
-    _odom_used_ns: int | None = None
 
     def run(self) -> int:
         """Until STOPPED (signal, duration, mission end) and the grace period; returns 0."""
@@ -607,6 +617,11 @@ class Runtime:
         sel = selectors.DefaultSelector()
         registered: int | None = None
         next_tick = self.clock()
+        # lockstep: the rover's arbiter queries are answered as they come, between ticks too
+        # (ArbiterRoles.answer_queries): the SITL holds the tick's burst until they are answered
+        answer = getattr(self.roles, "answer_queries", None) if self.cfg.lockstep else None
+        take: Callable[[], bool] | None = (getattr(self.roles, "take_queries", None)
+                                           if answer is not None else None)
         try:
             while True:
                 fd = self.mav.fileno()
@@ -623,7 +638,8 @@ class Runtime:
                 timeout = max(0.0, next_tick - now)
                 if registered is not None:
                     select_spinning(sel, timeout,
-                                    self.cfg.lockstep_spin_s if self.cfg.lockstep else 0.0)
+                                    self.cfg.lockstep_spin_s if self.cfg.lockstep else 0.0,
+                                    take)
                 else:
                     time.sleep(timeout)
                 now = self.clock()
@@ -636,14 +652,18 @@ class Runtime:
                 else:
                     due = now >= next_tick
                 if not due:
+                    if answer is not None:
+                        answer()
                     continue
                 if new:
                     assert att is not None
                     self._answered_ms = att.time_boot_ms
                     if self.cfg.lockstep:
-                        self._await_odometry()
+                        self._await_odometry(att.time_boot_ms)
                         now = self.clock()
                 self.tick(now, new_telemetry=new)
+                if answer is not None:
+                    answer()
                 if self.done(now):
                     break
                 if now >= next_tick + period:

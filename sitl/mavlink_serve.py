@@ -256,7 +256,11 @@ class Server:
     node's ``tick``: its odometry), ``late_tickers`` right after it (the node's ``flush``),
     ``preparers`` with the next tick's time right after the physics advanced, while the client
     computes (the node's ``prepare``: that tick's odometry, built ahead); ``awaiting`` report
-    what the last tick still waits for over Zenoh (:meth:`_await_replies`)."""
+    what the last tick still waits for over Zenoh (:meth:`_await_replies`), ``answered_first``
+    what this tick's tickers asked that the client must have answered before the tick's burst
+    goes out (lockstep, engaged: the rover node's arbiter polls -- the companion answers them
+    as they come while it waits for the burst, so they take effect in the tick they were sent
+    in whatever the wall-clock speed)."""
 
     def __init__(self, host: WorldHost, autopilot: MavlinkAutopilot, endpoints: Sequence[Endpoint],
                  *, tick_dt_s: float = 0.02, lockstep: bool = False, speedup: float = 1.0,
@@ -265,6 +269,7 @@ class Server:
                  tickers: Sequence[Callable[[float], object]] = (),
                  late_tickers: Sequence[Callable[[float], object]] = (),
                  awaiting: Sequence[Callable[[], int]] = (),
+                 answered_first: Sequence[Callable[[], int]] = (),
                  preparers: Sequence[Callable[[float], object]] = (),
                  signing: LinkSigning | None = None) -> None:
         if speedup <= 0:
@@ -282,6 +287,8 @@ class Server:
         self._tickers = list(tickers)
         self._late_tickers = list(late_tickers)
         self._awaiting = list(awaiting)
+        self._answered_first = list(answered_first)
+        self._engaged = False
         self._preparers = list(preparers)
         self.signing = signing
         """MAVLink 2 signing on every link (None: off): out signed, in checked first."""
@@ -347,7 +354,7 @@ class Server:
         if self._record is not None:
             t_us = int(time.time() * 1e6)
             for raw in raws:
-                self._record.write(t_us, raw)
+                self._record.write_frame(t_us, raw)
         self.stats.tx += len(raws)
 
     def _poll(self, timeout: float, *, spin_s: float = 0.0) -> None:
@@ -361,7 +368,7 @@ class Server:
                     continue   # refused (counted, logged once a second per kind)
                 self.stats.rx += 1
                 if self._record is not None:
-                    self._record.write(int(time.time() * 1e6), fr.raw)
+                    self._record.write_frame(int(time.time() * 1e6), fr.raw)
                 msg = fr.msg
                 if (msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
                         and msg.time_boot_ms >= self._tick_ms):
@@ -388,11 +395,15 @@ class Server:
         if self._replies_due:   # the rover node takes them in now: wait as late as that
             self._replies_due = False
             self._await_replies()
-        # what the client needs for the tick first -- the rover's odometry (Zenoh is the
-        # slower path), then the control burst ending with ATTITUDE -- and the rest while it
-        # computes
+        # the rover node's tick first (it takes in the last tick's cmd_vel and the arbiter's
+        # replies, sets the wheels and sends its arbiter polls), then what the client needs
+        # for the tick -- the control burst ending with ATTITUDE (in lockstep the rover's
+        # odometry of the tick went out a tick ahead: RoverNode.early_odometry) -- and the
+        # rest while it computes
         for f in self._tickers:
             f(self.t_s)
+        if self._engaged:
+            self._await(self._answered_first)
         self._send(control)
         self._send(self.ap.tick_rest(self.t_s))
         for f in self._late_tickers:
@@ -401,11 +412,16 @@ class Server:
     def _await_replies(self) -> None:
         """Lockstep: the last tick's answer is in and this tick's autopilot step is done; wait
         (at most :data:`LOCKSTEP_REPLY_WAIT_S` of wall time) before the rover node's tick for
-        what the last tick awaits over Zenoh, which may trail the MAVLink answer:
-        the answers to the polls it sent (the rover's arbiter participant) and the follower
-        rover's cmd_vel -- so each is taken in at the next tick whatever the wall-clock speed:
-        a handover lasts the same simulated time and the wheels lag the answer by one tick."""
-        waiting = [w for w in self._awaiting if w() > 0]
+        what the last tick awaits over Zenoh, which may trail the MAVLink answer -- the
+        follower rover's cmd_vel -- so it is taken in at the next tick whatever the
+        wall-clock speed: the wheels lag the answer by one tick. (The replies to the rover's
+        arbiter polls are awaited before the tick's burst: ``answered_first``.)"""
+        self._await(self._awaiting)
+
+    def _await(self, awaiting: Sequence[Callable[[], int]]) -> None:
+        """Wait (at most :data:`LOCKSTEP_REPLY_WAIT_S` of wall time) until each of
+        ``awaiting`` reports 0."""
+        waiting = [w for w in awaiting if w() > 0]
         if not waiting:
             return
         until = time.monotonic() + LOCKSTEP_REPLY_WAIT_S
@@ -452,6 +468,7 @@ class Server:
                     status = ExitStatus.DURATION
                     break
                 it0, was_engaged = time.monotonic(), engaged
+                self._engaged = self.lockstep and engaged
                 self._tick_out()
                 self._poll(0.0)
                 self._advance()

@@ -497,7 +497,8 @@ class RoverCore:
         if now_s >= self._odom_due - _EPS_S:
             prepared, self._prepared = self._prepared, None
             if prepared is not None and prepared[0] == now_s:
-                out.append(prepared[1])
+                if not prepared[3]:   # else the caller published it when it was prepared
+                    out.append(prepared[1])
                 self._prev_yaw = prepared[2]   # what building it would have left
             else:
                 out.append(self._odometry(now_s, stamp, xy, yaw, speed))
@@ -515,20 +516,23 @@ class RoverCore:
         self.ticks += 1
         return out
 
-    def prepare(self, now_s: float) -> None:
+    def prepare(self, now_s: float, *, sent: bool = False) -> Outgoing | None:
         """Build (and encode) the odometry sample of the tick at ``now_s`` [s] ahead of its
         :meth:`tick`, from the world state the host holds now -- the state that tick reports
-        (the serve loop calls this while the client computes, right after integrating). The
-        tick publishes it unchanged; nothing happens if it is not due or the tick is another."""
+        (the serve loop calls this while the client computes, right after integrating), and
+        return it. The tick publishes it unchanged -- or, with ``sent``, leaves it out of what
+        it returns: the caller published it already (lockstep: ahead of its tick). Nothing
+        happens (None) if it is not due; a sample prepared for another time is not used."""
         if now_s < self._odom_due - _EPS_S:
-            return
+            return None
         _, xy, yaw, speed = self._sensed()
         before = self._prev_yaw
         sample = self._odometry(now_s, self.stamp_ns(now_s), xy, yaw, speed)
-        self._prepared = (now_s, sample, self._prev_yaw)
+        self._prepared = (now_s, sample, self._prev_yaw, sent)
         self._prev_yaw = before   # the tick that publishes it moves the yaw-rate state on
+        return sample
 
-    _prepared: tuple[float, Outgoing, tuple[float, float] | None] | None = None
+    _prepared: tuple[float, Outgoing, tuple[float, float] | None, bool] | None = None
 
     def _sensed(self) -> tuple[Any, np.ndarray, float, float]:
         """The host's rover odometry now: (sample, position xy [m], yaw [rad], speed [m/s])."""
@@ -738,8 +742,21 @@ class RoverNode:
     """Replies (or errors) received from the arbiter, counted on Zenoh's thread."""
 
     def prepare(self, now_s: float) -> None:
-        """:meth:`RoverCore.prepare` (the serve loop's ``preparers``)."""
-        self.core.prepare(now_s)
+        """:meth:`RoverCore.prepare` (the serve loop's ``preparers``); with
+        :attr:`early_odometry`, the sample is published now."""
+        sample = self.core.prepare(now_s, sent=self.early_odometry)
+        if sample is not None and self.early_odometry:
+            self._publish([sample], record=False)
+            self._unrecorded.append(sample)   # recorded in flush(), in stamp order
+
+    early_odometry = False
+    """Publish each odometry sample as soon as it is built -- after the world is integrated to
+    its time, a tick ahead of the tick that reports it -- instead of in that tick. Lockstep
+    only (the serve loop sets it with ``--lockstep``): the sample, stamped with the simulated
+    time of its state, is then already at the client when the tick's MAVLink burst comes,
+    instead of trailing it by Zenoh's delivery (0.1-0.3 ms here, which the client waited
+    out every tick). A lockstep client pairs it with the tick by its stamp
+    (``companion.runtime``); in real time it would come one period early, so it stays off."""
 
     def _take_cmd_vel(self) -> None:
         if self._sub is not None:
@@ -848,10 +865,10 @@ class RoverNode:
             self._unrecorded += outs   # recorded in flush(), off the critical path
         else:
             self._publish(outs)
-        # the arbiter's polls before the MAVLink burst, as the odometry: the companion then
-        # has them when it ticks, and answers within the tick (deferred, a poll lands in the
-        # companion's next tick or later, by wall-clock speed, and the handover's simulated
-        # length stops being reproducible)
+        # the arbiter's polls before the MAVLink burst, as the odometry: in lockstep the serve
+        # loop holds the burst until their replies are in (awaiting_replies), so the companion
+        # has answered them before its tick, and a handover lasts the same simulated time
+        # whatever the wall-clock speed
         self._queries(now_s)
 
     defer_extras = False

@@ -191,17 +191,11 @@ def test_arbiter_key():
         assert k.arbiter == "r1/arbiter"
 
 
-@pytest.mark.e2e
-@pytest.mark.timeout(60)
-def test_queryable_and_get_on_loopback(tmp_path):
-    """The real adapters on two Zenoh sessions: the rover node's get reaches the companion's
-    queryable and the replies make it follow; the tick never waits for them."""
+def _loopback_confs():
     import socket
 
     import zenoh
     from sitl_mavlink_helpers import free_port
-
-    from sitl.rover_node import RoverNode
 
     port = free_port(socket.SOCK_STREAM)
 
@@ -214,16 +208,75 @@ def test_queryable_and_get_on_loopback(tmp_path):
         else:
             c.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
         return c
+    return conf(True), conf(False)
 
+
+def _loopback_rover(tmp_path):
+    """A Zenoh rover node with an arbiter participant listening on loopback, the companion's
+    ArbiterHost for its scenario (a schedule that never switches), and the config that
+    connects to the node."""
+    from sitl.rover_node import RoverNode
+
+    listen, connect = _loopback_confs()
     path = tmp_path / "scen.toml"
     path.write_text(SCHEDULE.replace("[3.0]", "[100.0]"))
     sc = scn.load(str(path))
     host = WorldHost(WorldParams(), np.array([0.0, 0.0, 6.2]), np.array([0.0, 0.0, 0.0]))
-    node = RoverNode(host, conf(True), RoverNodeParams(), scenario=sc)
+    node = RoverNode(host, listen, RoverNodeParams(), scenario=sc)
     node.use_arbiter()
+    return node, ArbiterHost(mi.Mission(sc)), connect
+
+
+@pytest.mark.e2e
+@pytest.mark.timeout(60)
+def test_queries_taken_while_waiting_are_answered_between_ticks(tmp_path):
+    """Lockstep: the runtime's spin asks ``take_queries`` (True once a poll waits), and
+    ``answer_queries`` answers every waiting one between ticks -- what the SITL waits for
+    before it sends the tick's burst -- and the rover gets to follow on those answers alone."""
+    import zenoh
+
+    node, ah, connect = _loopback_rover(tmp_path)
     clock = [0.0]
-    ah = ArbiterHost(mi.Mission(sc))
-    with node, zenoh.open(conf(False)) as s:
+    with node, zenoh.open(connect) as s:
+        link = ArbiterLink(ah, zenoh_keys.arbiter_key("")).open(s)
+        rs = ArbiterRoles(ah, link, lambda: clock[0])
+        answered = 0
+        try:
+            end = time.monotonic() + 20
+            while node.core.role is not arb.Role.FOLLOW and time.monotonic() < end:
+                sent = node.queries
+                node.tick(clock[0])
+                polled = node.queries - sent
+                until = time.monotonic() + (1.0 if polled else 0.0)
+                while not rs.take_queries() and time.monotonic() < until:
+                    time.sleep(0.001)
+                before = ah.queries
+                assert before == answered                # taken in, not answered
+                rs.answer_queries()
+                answered = ah.queries
+                assert answered - before == polled, (answered, before, polled)
+                until = time.monotonic() + 1.0
+                while node.awaiting_replies() and time.monotonic() < until:
+                    time.sleep(0.001)
+                assert node.awaiting_replies() == 0      # the replies reach the rover
+                ah.service(clock[0], clock[0])
+                time.sleep(0.005)
+                clock[0] += DT
+        finally:
+            link.close()
+    assert node.core.role is arb.Role.FOLLOW and answered > 0
+
+
+@pytest.mark.e2e
+@pytest.mark.timeout(60)
+def test_queryable_and_get_on_loopback(tmp_path):
+    """The real adapters on two Zenoh sessions: the rover node's get reaches the companion's
+    queryable and the replies make it follow; the tick never waits for them."""
+    import zenoh
+
+    node, ah, connect = _loopback_rover(tmp_path)
+    clock = [0.0]
+    with node, zenoh.open(connect) as s:
         link = ArbiterLink(ah, zenoh_keys.arbiter_key("")).open(s)
         rs = ArbiterRoles(ah, link, lambda: clock[0])
         worst = 0.0

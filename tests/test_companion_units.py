@@ -552,3 +552,112 @@ def test_mission_end_waits_for_the_autopilots_own_report():
     assert Runtime._reported_mission_end(rt(45_020, 15.0))
     assert Runtime._reported_mission_end(rt(1_000, None))
     assert Runtime._reported_mission_end(rt(None, 15.0))
+
+
+def _odom_sample(stamp_ns, x):
+    from companion.core.telemetry import RoverOdometry
+    from companion.rover_link import OdomSample
+    return OdomSample(RoverOdometry(pos_m=np.array([[x, 0.0]]), yaw_rad=np.zeros(1),
+                                    speed_m_s=np.zeros(1)), stamp_ns, 0.0)
+
+
+class _LateRover:
+    """A RoverLink (unopened) whose poll delivers queued samples, one per poll."""
+
+    def __init__(self, now, later=()):
+        import zenoh
+
+        from companion.rover_link import RoverLink
+        from protocols.zenoh_keys import RoverTopics, rover_keys
+        self.link = RoverLink(zenoh.Config(), rover_keys("bridge", RoverTopics()))
+        for o in now:
+            self.link.recent.append(o)
+            self.link.odom = o
+        self.later = list(later)
+        self.polls = 0
+        self.link.poll = self.poll   # type: ignore[method-assign]
+
+    def poll(self, now):
+        self.polls += 1
+        if self.later:
+            o = self.later.pop(0)
+            self.link.recent.append(o)
+            self.link.odom = o
+
+
+def test_rover_link_at_stamp_finds_the_newest_sample_within_the_tolerance():
+    r = _LateRover([_odom_sample(s, float(i)) for i, s in
+                    enumerate((20_000_000, 40_000_000, 40_000_000, 60_000_000))]).link
+    assert r.at_stamp(40_000_000, 0).odom.pos_m[0, 0] == 2.0        # the newer duplicate
+    assert r.at_stamp(40_400_000, 500_000).odom.pos_m[0, 0] == 2.0
+    assert r.at_stamp(50_000_000, 500_000) is None
+    assert r.at_stamp(20_000_000, 0).odom.pos_m[0, 0] == 0.0
+
+
+def test_lockstep_odometry_is_paired_with_the_attitude_by_stamp():
+    """In lockstep the tick's odometry is the sample stamped at the ATTITUDE's time, though a
+    newer one (the SITL sends each a tick ahead) is in; one not in yet is waited for; a rover
+    on another clock misses once (a bounded wait), then the newest is taken without waiting
+    until a stamp matches again."""
+    from types import SimpleNamespace
+
+    from companion.runtime import Runtime
+
+    def rt(rover):
+        return SimpleNamespace(rover=rover.link, _odom_each_tick=True, _tick_odom=None,
+                               stats=SimpleNamespace(odom_waits_missed=0), clock=lambda: 0.0)
+
+    early = _LateRover([_odom_sample(1_000_000_000, 1.0), _odom_sample(1_020_000_000, 2.0)])
+    r = rt(early)
+    Runtime._await_odometry(r, 1000)
+    assert Runtime._odom(r).odom.pos_m[0, 0] == 1.0 and early.polls == 0
+    assert early.link.odom.odom.pos_m[0, 0] == 2.0                  # not the newest
+
+    late = _LateRover([_odom_sample(980_000_000, 0.0)],
+                      [_odom_sample(990_000_000, 9.0), _odom_sample(1_000_000_000, 1.0)])
+    r = rt(late)
+    Runtime._await_odometry(r, 1000)
+    assert Runtime._odom(r).odom.pos_m[0, 0] == 1.0 and late.polls == 2
+    assert r.stats.odom_waits_missed == 0
+
+    wall = _LateRover([_odom_sample(1_765_000_000_000_000_000, 5.0)])   # a wall-clock rover
+    r = rt(wall)
+    Runtime._await_odometry(r, 1000)
+    assert r.stats.odom_waits_missed == 1 and Runtime._odom(r).odom.pos_m[0, 0] == 5.0
+    polls = wall.polls
+    Runtime._await_odometry(r, 1020)                                # no second wait
+    assert wall.polls == polls and r.stats.odom_waits_missed == 1
+    assert Runtime._odom(r).odom.pos_m[0, 0] == 5.0
+
+
+def test_select_spinning_ready_ends_the_spin():
+    """``ready`` (a Zenoh ring outside the selector) ends the spin at once; without it the
+    wait runs its course."""
+    import selectors
+    import socket
+    import time
+
+    from companion.lockstep import select_spinning
+
+    a, b = socket.socketpair()
+    try:
+        sel = selectors.DefaultSelector()
+        sel.register(a, selectors.EVENT_READ)
+        calls = []
+
+        def ready():
+            calls.append(1)
+            return len(calls) >= 3
+
+        t0 = time.monotonic()
+        assert select_spinning(sel, 5.0, 5.0, ready) == []
+        assert len(calls) == 3 and time.monotonic() - t0 < 2.0
+        t0 = time.monotonic()
+        assert select_spinning(sel, 0.05, 0.02) == []
+        assert time.monotonic() - t0 >= 0.045
+        b.send(b"x")
+        assert len(select_spinning(sel, 5.0, 5.0, lambda: False)) == 1
+        sel.close()
+    finally:
+        a.close()
+        b.close()

@@ -473,6 +473,38 @@ def test_tlog_write_read_round_trip_with_link_bits():
         encode_record(-1, frames[0])
 
 
+@pytest.mark.parametrize("link", [None, 0, 3])
+def test_tlog_write_frame_writes_the_bytes_write_does(link):
+    """``write_frame`` (framed by the codec, not parsed again) = ``write``, byte for byte,
+    link bits included; the timestamp is still checked."""
+    enc = Codec(1, 1)
+    frames = [enc.encode(m) for m in sample_messages()]
+    a, b = io.BytesIO(), io.BytesIO()
+    wa, wb = TlogWriter(a, link=link), TlogWriter(b, link=link)
+    for i, f in enumerate(frames):
+        wa.write(1_655_273_325_940_579 + 1001 * i, f)
+        wb.write_frame(1_655_273_325_940_579 + 1001 * i, f)
+    assert a.getvalue() == b.getvalue() and wa.records == wb.records == len(frames)
+    with pytest.raises(LocalProtocolError):
+        wb.write_frame(-1, frames[0])
+    with pytest.raises(LocalProtocolError):
+        wb.write_frame(1 << 64, frames[0])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(min_size=0, max_size=300), st.integers(0, 255))
+def test_frame_crc_fastcrc_equals_pymavlinks_x25(data, extra):
+    """The classifier's CRC by fastcrc's function directly equals pymavlink's x25crc object
+    (its fallback without fastcrc)."""
+    from protocols.mavlink.codec import _crc_with, _crc_with_x25
+
+    c = mav.x25crc(data)
+    c.accumulate(bytes([extra]))
+    assert _crc_with_x25(mav)(data, extra) == c.crc
+    if mav.mcrf4xx is not None:
+        assert _crc_with(mav.mcrf4xx)(data, extra) == c.crc
+
+
 def test_tlog_reader_resyncs_after_garbage_and_counts_a_truncated_tail():
     enc = Codec(1, 1)
     recs = [encode_record(10_000 + i, enc.encode(heartbeat())) for i in range(4)]

@@ -397,21 +397,40 @@ def test_rmw_zenoh_bad_attachments_never_move_the_rover(attachment):
     harness(KeyStyle.RMW_ZENOH).check_rejected(twist(0.5), attachment)
 
 
-def test_prepared_odometry_is_the_ticks_own():
-    """RoverCore.prepare (the serve loop builds the odometry while the client computes) gives
-    the tick the sample it would have built itself, byte for byte, tick after tick; a
-    prepared sample for another time is not used."""
+def _twin_followers(cmd, ticks=30):
+    """Two identical following rover cores on identical hosts, driven by ``cmd(k)`` (V, ω):
+    yields ``(k, t, a, b)`` after each 20 ms step of both worlds."""
     host_a, a = make((1.0, 2.0, 0.3))
     host_b, b = make((1.0, 2.0, 0.3))
     for core in (a, b):
         core.set_leader(False)
     t = 0.0
-    for k in range(30):
+    for k in range(ticks):
         t = round(t + 0.02, 9)
         for host in (host_a, host_b):
-            host.rover_cmd = np.array([0.4, 0.2])
+            host.rover_cmd = np.array(cmd(k))
             host.advance(0.02)
+        yield k, t, a, b
+
+
+def test_prepared_odometry_is_the_ticks_own():
+    """RoverCore.prepare (the serve loop builds the odometry while the client computes) gives
+    the tick the sample it would have built itself, byte for byte, tick after tick; a
+    prepared sample for another time is not used."""
+    for k, t, a, b in _twin_followers(lambda k: (0.4, 0.2)):
         a.prepare(t if k != 7 else t + 0.02)   # tick 7: prepared for the wrong time
         odom_a = [o.payload for o in a.tick(t) if o.topic == "odom"]
         odom_b = [o.payload for o in b.tick(t) if o.topic == "odom"]
         assert odom_a == odom_b and len(odom_a) == 1, k
+
+
+def test_odometry_sent_when_prepared_is_left_out_of_its_tick():
+    """``prepare(t, sent=True)`` (lockstep: RoverNode.early_odometry publishes the sample a tick
+    ahead) returns the sample the tick would have built, byte for byte, and that tick then
+    leaves it out; the yaw-rate state moves on as if the tick had built it."""
+    for k, t, a, b in _twin_followers(lambda k: (0.4, 0.2 if k < 15 else -0.3)):
+        sent = a.prepare(t, sent=True)
+        assert [o.topic for o in a.tick(t)].count("odom") == 0, k
+        odom_b = [o.payload for o in b.tick(t) if o.topic == "odom"]
+        assert sent is not None and [sent.payload] == odom_b, k
+    assert a.prepare(t + 0.001, sent=True) is None   # not due

@@ -31,6 +31,7 @@ from __future__ import annotations
 import enum
 import struct
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -192,6 +193,24 @@ class CodecStats:
             self.bad_bytes += len(ev.raw)
 
 
+def _crc_with(mcrf4xx: Callable[[bytes, int], int]) -> Callable[[bytes, int], int]:
+    """The frame CRC (CRC-16/MCRF4XX over ``header[1:] + payload``, then ``crc_extra``) by
+    fastcrc's function directly: 0.8 µs a frame instead of 2.2 µs through pymavlink's
+    ``x25crc`` object (the same function underneath)."""
+    def crc(data: bytes, crc_extra: int) -> int:
+        return mcrf4xx(bytes((crc_extra,)), mcrf4xx(data, 0xFFFF))
+    return crc
+
+
+def _crc_with_x25(dialect: Any) -> Callable[[bytes, int], int]:
+    """The frame CRC by the dialect's ``x25crc`` (its pure-Python loop without fastcrc)."""
+    def crc(data: bytes, crc_extra: int) -> int:
+        c = dialect.x25crc(data)
+        c.accumulate(bytes((crc_extra,)))
+        return int(c.crc)
+    return crc
+
+
 class FrameClassifier:
     """Turns one complete candidate frame into a Frame or a BadFrame (pure, never raises).
 
@@ -202,6 +221,9 @@ class FrameClassifier:
     def __init__(self, dialect: Any = None, decode_only: frozenset[int] | None = None) -> None:
         self.dialect: Any = mav if dialect is None else dialect
         self._mav: Any = self.dialect.MAVLink(None, 0, 0)
+        fast = getattr(self.dialect, "mcrf4xx", None)   # fastcrc's, when pymavlink found it
+        self._crc: Callable[[bytes, int], int] = (
+            _crc_with(fast) if fast is not None else _crc_with_x25(self.dialect))
         self.decode_only = decode_only
         """Message ids to decode (None: all). Others are CRC-checked and reported as
         ``BadFrame(NOT_DECODED)``: pymavlink's decode is ~30 µs a frame, and a companion
@@ -214,12 +236,11 @@ class FrameClassifier:
         if msgtype is None:
             return BadFrame(BadReason.UNKNOWN_MSG_ID, raw, f"msgid {hdr.msgid}", hdr)
         end = hdr.header_len + hdr.payload_len
-        crc = self.dialect.x25crc(raw[1:end])
-        crc.accumulate(bytes([msgtype.crc_extra]))
+        crc = self._crc(raw[1:end], msgtype.crc_extra)
         wire_crc = raw[end] | (raw[end + 1] << 8)
-        if crc.crc != wire_crc:
+        if crc != wire_crc:
             return BadFrame(
-                BadReason.BAD_CRC, raw, f"msgid {hdr.msgid}: 0x{wire_crc:04x} != 0x{crc.crc:04x}"
+                BadReason.BAD_CRC, raw, f"msgid {hdr.msgid}: 0x{wire_crc:04x} != 0x{crc:04x}"
             )
         if self.decode_only is not None and hdr.msgid not in self.decode_only:
             return BadFrame(BadReason.NOT_DECODED, raw, f"msgid {hdr.msgid}", hdr)

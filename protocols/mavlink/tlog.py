@@ -89,6 +89,18 @@ class TlogWriter:
         self._sink.write(encode_record(timestamp_us, frame, link=self._link))
         self.records += 1
 
+    def write_frame(self, timestamp_us: int, frame: bytes) -> None:
+        """:meth:`write` for a frame the codec framed (:meth:`.codec.Codec.encode`) or
+        classified (a ``Frame``'s or ``NOT_DECODED`` ``BadFrame``'s ``raw``: one complete
+        frame), so not parsed again: 0.1 µs a record instead of 2.6 µs, on a link's every
+        message, both ways. The timestamp is still checked."""
+        if not 0 <= timestamp_us < (1 << 64):
+            raise LocalProtocolError(f"timestamp_us must fit uint64, got {timestamp_us}")
+        if self._link is not None:
+            timestamp_us = (timestamp_us & ~3) | self._link
+        self._sink.write(_TS.pack(timestamp_us) + frame)
+        self.records += 1
+
 
 def mavproxy_link(timestamp_us: int) -> int:
     """The low 2 bits MAVProxy uses as link number (3 = its own). Meaningless for logs

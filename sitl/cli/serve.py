@@ -172,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
     record = open(args.record, "wb") if args.record else None
     try:
         with contextlib.ExitStack() as stack:
-            tickers, late, awaiting, prepare = [], [], [], []
+            tickers, late, awaiting, answered_first, prepare = [], [], [], [], []
             if args.rover:
                 try:
                     node = _rover_node(args, host, wp)
@@ -187,12 +187,14 @@ def run(args: argparse.Namespace) -> int:
                     print(f"skyleash-sitl serve: {e}", file=sys.stderr)
                     return 2
                 node.defer_extras = True
+                node.early_odometry = bool(args.lockstep)
                 tickers.append(node.tick)
                 late.append(node.flush)
-                awaiting.append(node.awaiting_replies)
+                answered_first.append(node.awaiting_replies)
                 awaiting.append(node.awaiting_cmd_vel)
                 prepare.append(node.prepare)
-            rc = _serve(args, host, ap, endpoints, record, tickers, late, awaiting, prepare)
+            rc = _serve(args, host, ap, endpoints, record, tickers, late, awaiting,
+                        answered_first, prepare)
             if args.rover:
                 logging.getLogger("sitl.rover").info(
                     "rover: cmd_vel accepted %d, rejected %s", node.accepted,
@@ -228,6 +230,7 @@ def _rover_node(args: argparse.Namespace, host: Any, wp: Any) -> Any:
 
 def _serve(args: argparse.Namespace, host: Any, ap: Any, endpoints: Any, record: Any,
            tickers: list[Any], late_tickers: list[Any], awaiting: list[Any],
+           answered_first: list[Any],
            preparers: list[Any]) -> int:
     from sitl.mavlink_serve import Server
 
@@ -235,6 +238,7 @@ def _serve(args: argparse.Namespace, host: Any, ap: Any, endpoints: Any, record:
                     speedup=args.speedup, lockstep_timeout_s=args.lockstep_timeout,
                     lockstep_spin_s=args.lockstep_spin / 1000.0,
                     record=record, tickers=tickers, late_tickers=late_tickers, awaiting=awaiting,
+                    answered_first=answered_first,
                     preparers=preparers, signing=args.signing)
     try:
         server.open()
