@@ -31,7 +31,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from companion.core import admittance, eso, estimators, method28, rover
+from companion.core import admittance, eso, estimators, fastcore, method28, rover
 from companion.core.model import F64
 from companion.core.params import (
     AdmittanceParams,
@@ -89,6 +89,15 @@ class CoreParams:
     (0.3–0.7 m on the obstacle course, which the LQR answers with a lurch). 2 s keeps the
     extra speed at 1.5·offset/T ≈ 0.5 m/s for the largest offset seen (0.68 m). 0: step at
     once (the paper; also ``handover="paper"``)."""
+    kernel: Literal["numpy", "numba"] = "numpy"
+    """Who computes the steady ticks (:func:`fast_path_applies`) at a batch of one: the numpy
+    reference (:func:`step_numpy`) or its compiled copy (:mod:`companion.core.fastcore`, equal
+    up to round-off; every other tick is numpy's either way). MEASURED_KERNEL_NOTE
+
+    "numpy" by default because the in-process results are compared bit for bit: a sweep's
+    batch (numpy, batch > 1) against its single runs (tests/test_sweep.py), golden traces
+    replayed against the recorded bytes. The companion process selects "numba"
+    (companion/cli.py; ``--params`` ``core.kernel = "numpy"`` turns it back)."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -96,6 +105,9 @@ class CoreParams:
                                  f"got {self.variant!r}")
         if self.handover not in ("bumpless", "paper"):
             raise ParameterError("CoreParams.handover must be 'bumpless' or 'paper'")
+        if self.kernel not in ("numpy", "numba"):
+            raise ParameterError(f"CoreParams.kernel must be 'numpy' or 'numba', "
+                                 f"got {self.kernel!r}")
         _check("CoreParams.control_dt_s", self.control_dt_s, positive=True)
         _check("CoreParams.rover_position_gain_1_s", self.rover_position_gain_1_s, nonneg=True)
         _check("CoreParams.leader_rejoin_s", self.leader_rejoin_s, nonneg=True)
@@ -178,14 +190,31 @@ class CoreDesign:
     eso: eso.EsoDesign
     adm: admittance.AdmittanceDesign
     m28: method28.Method28Design
+    fast: fastcore.FastCore | None = None
+    """The design packed for the compiled steady tick (``kernel="numba"``, one parameter set,
+    not ``method_28``), else None: every tick is numpy's."""
 
 
 def design(params: CoreParams) -> CoreDesign:
-    """All start-up computation: observer gain, exact discretisations."""
+    """All start-up computation: observer gain, exact discretisations (and, with
+    ``kernel="numba"``, their packing for the kernel; nothing is compiled here)."""
     dt = params.control_dt_s
-    return CoreDesign(params=params, eso=eso.design(params.quad, params.eso, dt),
-                      adm=admittance.design(params.admittance, dt),
-                      m28=method28.design(params.method28, dt))
+    d_eso = eso.design(params.quad, params.eso, dt)
+    d_adm = admittance.design(params.admittance, dt)
+    fast = None
+    if params.kernel == "numba" and params.variant != "method_28":
+        try:
+            fast = fastcore.pack(
+                params.quad, params.tether, params.rover, params.eso, params.estimator, d_eso,
+                d_adm, control_dt_s=dt,
+                with_velocity=params.variant == "with_velocity_estimation",
+                velocity_feedforward=params.quad_velocity_feedforward,
+                rover_position_gain_1_s=params.rover_position_gain_1_s,
+                rover_allow_reverse=params.rover_allow_reverse)
+        except ValueError:   # batched parameters: a batch runs on numpy anyway
+            fast = None
+    return CoreDesign(params=params, eso=d_eso, adm=d_adm,
+                      m28=method28.design(params.method28, dt), fast=fast)
 
 
 def _fade(age_s: F64, duration_s: float) -> tuple[F64, F64]:
@@ -237,7 +266,71 @@ def initial_state(d: CoreDesign, inp: CoreInputs, now_s: float) -> CoreState:
 
 def step(state: CoreState, inp: CoreInputs, now_s: float,
          d: CoreDesign) -> tuple[CoreState, CoreOutputs]:
-    """One control tick (module docstring). ``now_s`` [s] is the tick's time."""
+    """One control tick (module docstring). ``now_s`` [s] is the tick's time.
+
+    :func:`step_numpy` computes it, except a steady tick with ``kernel="numba"``
+    (:func:`fast_path_applies`), which the compiled kernel computes (equal up to round-off)."""
+    if d.fast is not None and fast_path_applies(state, inp, d):
+        return _step_fast(state, inp, now_s, d, d.fast)
+    return step_numpy(state, inp, now_s, d)
+
+
+def fast_path_applies(state: CoreState, inp: CoreInputs, d: CoreDesign) -> bool:
+    """The tick is a steady one the kernel computes: the design is packed (``kernel="numba"``,
+    one parameter set, not ``method_28``), a batch of one, no role switch, no
+    ``hold_follower``, no rejoin in progress. The ESO may run on stamped samples
+    (:func:`companion.core.eso.resequence` stays numpy; the rest goes through the kernel)."""
+    return (d.fast is not None and not inp.hold_follower and state.rejoin_offset is None
+            and inp.role.shape == (1,) and state.role.shape == (1,)
+            and inp.role[0] == state.role[0])
+
+
+def _step_fast(state: CoreState, inp: CoreInputs, now_s: float, d: CoreDesign,
+               fc: fastcore.FastCore) -> tuple[CoreState, CoreOutputs]:
+    """:func:`step_numpy` of a steady tick (:func:`fast_path_applies`) by the kernel; the new
+    state and the outputs are views of the kernel's one fresh output array."""
+    q = inp.quad
+    eso_log = state.eso_log
+    eso_x = state.eso_x
+    run_eso = True
+    if inp.quad_samples is not None and d.params.eso.resequence_window_s > 0.0:
+        eso_log = eso.resequence(eso_log or eso.SampleLog(), inp.quad_samples, d.eso,
+                                 d.params.quad, d.params.eso, float(q.thrust_norm[0]))
+        if eso_log.post:
+            eso_x = eso_log.post[-1][1][None]
+        run_eso = False
+    est = state.est
+    buf = fastcore.tick(fc, eso_x, state.eso_u, run_eso, q.att_rad, q.rates_rad_s, q.pos_m,
+                        q.vel_m_s, q.thrust_norm, est.lowpass, est.kf_x, est.kf_p, state.adm,
+                        inp.rover.pos_m, inp.rover.yaw_rad, inp.quad_mission,
+                        int(inp.role[0]))
+    role = inp.role.copy()
+    quad_sp = buf[None, fastcore.O_QUAD_SP:fastcore.O_QUAD_SP + 7]
+    leader_pos = buf[None, fastcore.O_LEADER_POS:fastcore.O_LEADER_POS + 2]
+    leader_vel = buf[None, fastcore.O_LEADER_VEL:fastcore.O_LEADER_VEL + 2]
+    new_state = CoreState(
+        eso_x=buf[None, fastcore.O_ESO_X:fastcore.O_ESO_X + 15],
+        eso_u=buf[None, fastcore.O_ESO_U:fastcore.O_ESO_U + fc.n_u],
+        adm=buf[fastcore.O_ADM:fastcore.O_ADM + 6].reshape(1, 2, 3),
+        est=estimators.EstimatorState(
+            lowpass=buf[None, fastcore.O_LOWPASS:fastcore.O_LOWPASS + 2],
+            kf_x=buf[fastcore.O_KF_X:fastcore.O_KF_X + 4].reshape(1, 2, 2),
+            kf_p=buf[fastcore.O_KF_P:fastcore.O_KF_P + 4].reshape(1, 2, 2)),
+        m28=state.m28, role=role, quad_sp=quad_sp, t_s=now_s, eso_log=eso_log)
+    out = CoreOutputs(quad_setpoint=quad_sp,
+                      rover_cmd=buf[None, fastcore.O_ROVER_CMD:fastcore.O_ROVER_CMD + 2],
+                      rover_cmd_active=role == QUAD_LEADS,
+                      force_on_quad_n=buf[None, fastcore.O_ESO_X + 12:fastcore.O_ESO_X + 15],
+                      leader_pos_m=leader_pos, leader_vel_m_s=leader_vel,
+                      follower_ref_m=buf[None, fastcore.O_REF:fastcore.O_REF + 2],
+                      role=role.copy())
+    return new_state, out
+
+
+def step_numpy(state: CoreState, inp: CoreInputs, now_s: float,
+               d: CoreDesign) -> tuple[CoreState, CoreOutputs]:
+    """One control tick in numpy, any batch (module docstring): the reference, every equation
+    in its module's function."""
     p = d.params
     q = inp.quad
     role = inp.role
@@ -361,4 +454,4 @@ class CompanionCore:
 
 
 __all__ = ["VARIANTS", "CompanionCore", "CoreDesign", "CoreInputs", "CoreOutputs", "CoreParams",
-           "CoreState", "design", "initial_state", "step"]
+           "CoreState", "design", "fast_path_applies", "initial_state", "step", "step_numpy"]
