@@ -170,7 +170,9 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     try:
         url = parse_url(args.mavlink)
         m = mi.load(args.scenario)
-        cp = cc.CoreParams(control_dt_s=1.0 / args.rate)
+        # the steady ticks on the compiled kernel (companion.core.fastcore; CoreParams.kernel
+        # has the measurement); ``core.kernel = "numpy"`` in --params turns it back
+        cp = cc.CoreParams(control_dt_s=1.0 / args.rate, kernel="numba")
         cp = mi.apply_core_overrides(cp, m.params)
         envelope = mi.envelope_overrides(Envelope(), m.params)
         if args.params:
@@ -185,6 +187,10 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             zopts = dataclasses.replace(zopts, connect=(*zopts.connect, args.zenoh))
         zconf = zenoh_config.build_config(zopts, [DEFAULT_ZENOH_LISTEN])
         core = cc.CompanionCore(cp)
+        if core.design.fast is not None:   # load (or compile) it now, not on the first tick
+            from companion.core import fastcore
+            logging.getLogger("skyleash.companion").info(
+                "event=core_kernel kernel=numba load_s=%.2f", fastcore.compile_now())
         signing = None
         if args.signing_key is not None:
             from companion.mavlink_signing import LinkSigning

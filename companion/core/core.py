@@ -92,12 +92,21 @@ class CoreParams:
     kernel: Literal["numpy", "numba"] = "numpy"
     """Who computes the steady ticks (:func:`fast_path_applies`) at a batch of one: the numpy
     reference (:func:`step_numpy`) or its compiled copy (:mod:`companion.core.fastcore`, equal
-    up to round-off; every other tick is numpy's either way). MEASURED_KERNEL_NOTE
+    up to round-off; every other tick is numpy's either way). Measured
+    (tools/bench/bench_core.py, 2 cores shared with another job, load ≈ 1.7): a steady tick
+    95 µs in numpy against 12 µs compiled back to back, 189 µs against 41 µs (median) with
+    a 2.5 ms sleep before each tick as in the companion's lockstep loop; the kernel call
+    itself 4 µs, its first compile 1.8 s, a later process's cached load 0.26 s.
 
-    "numpy" by default because the in-process results are compared bit for bit: a sweep's
-    batch (numpy, batch > 1) against its single runs (tests/test_sweep.py), golden traces
-    replayed against the recorded bytes. The companion process selects "numba"
-    (companion/cli.py; ``--params`` ``core.kernel = "numpy"`` turns it back)."""
+    "numpy" by default all the same, because the in-process results are compared bit for
+    bit: a sweep's batch (numpy: batch > 1) against its single runs (tests/test_sweep.py),
+    the golden traces' companion replay against the recorded bytes (tests/test_traces.py).
+    The in-process loop, experiments and sweeps therefore run the reference; the companion
+    process selects "numba" (companion/cli.py, where its compute per tick measured median
+    227 → 99 µs in tools/bench/bench_loop.py; ``core.kernel = "numpy"`` in ``--params``
+    turns it back), whose setpoints over sockets differ from the in-process loop's by
+    round-off (≤ 1e-12 relative per tick, tests/test_fastcore.py) on top of the link's
+    differences (tests/test_run_e2e.py: within 2 %)."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
