@@ -98,10 +98,13 @@ class CoreParams:
     a 2.5 ms sleep before each tick as in the companion's lockstep loop; the kernel call
     itself 4 µs, its first compile 1.8 s, a later process's cached load 0.26 s.
 
-    "numpy" by default all the same, because the in-process results are compared bit for
-    bit: a sweep's batch (numpy: batch > 1) against its single runs (tests/test_sweep.py),
-    the golden traces' companion replay against the recorded bytes (tests/test_traces.py).
-    The in-process loop, experiments and sweeps therefore run the reference; the companion
+    "numpy" by default all the same, to keep the in-process results' bit-for-bit identities:
+    a sweep's batch (numpy: batch > 1) equals its single runs exactly (the spot checks of
+    tools/bench/bench_sweep.py, max |Δ| = 0; :func:`companion.core.eso._rowwise`), which
+    single runs on the kernel would turn into round-off (the 100 s circle in-process: setpoints
+    2e-14 m apart, RMS 0.13502636920037345 vs …33 m). (Tried with "numba" as the
+    default: the golden traces, float32 on the wire, and tests/test_sweep.py, atol 1e-9,
+    still pass.) The in-process loop, experiments and sweeps run the reference; the companion
     process selects "numba" (companion/cli.py, where its compute per tick measured median
     227 → 99 µs in tools/bench/bench_loop.py; ``core.kernel = "numpy"`` in ``--params``
     turns it back), whose setpoints over sockets differ from the in-process loop's by
