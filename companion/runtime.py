@@ -416,10 +416,10 @@ class Runtime:
 
     def _thrust(self, now: float) -> float:
         c = self.mav.cache
+        if c.thrust is not None and c.age(c.thrust, now) <= THRUST_MAX_AGE_S:
+            return c.thrust.value   # every tick: the fallbacks' parameters only below
         ep = self.core.params.eso
         hover = float(np.asarray(ep.hover_thrust_norm).reshape(-1)[0])
-        if c.thrust is not None and c.age(c.thrust, now) <= THRUST_MAX_AGE_S:
-            return c.thrust.value
         if c.imu_zacc is not None and c.age(c.imu_zacc, now) <= THRUST_MAX_AGE_S:
             if not self._warned_imu:
                 self._warned_imu = True

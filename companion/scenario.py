@@ -87,9 +87,12 @@ class PathSpec:
         if self.kind == "circle":
             w = 2.0 * math.pi / self.period_s
             a = self.phase_rad + w * tau
-            c = np.asarray(self.center_m)
-            pos = c + self.radius_m * np.array([math.cos(a), math.sin(a)])
-            vel = self.radius_m * w * np.array([-math.sin(a), math.cos(a)])
+            ca, sa = math.cos(a), math.sin(a)
+            r, rw = self.radius_m, self.radius_m * w
+            # on floats, in numpy's order (c + r·[cos, sin], (r·w)·[−sin, cos]): the same bits
+            # as the array expressions, without their temporaries (the companion's every tick)
+            pos = np.array([self.center_m[0] + r * ca, self.center_m[1] + r * sa])
+            vel = np.array([rw * -sa, rw * ca])
         elif self.kind == "line":
             s = min(self.speed_m_s * tau, self.length_m)
             ds = self.speed_m_s if s < self.length_m else 0.0
