@@ -49,6 +49,9 @@ def test_run_circle_over_sockets_matches_in_process(tmp_path, autopilot, in_proc
     assert rel < 0.02
     assert abs(m["sync_index"] - in_process["sync_index"]) < 0.01
     assert m["role_switches"] == 1 and max(m["handover_jump_m"]) < 0.05
+    # the companion computed its steady ticks on the compiled core (the in-process twin on the
+    # numpy reference): the RMS above agrees across the two
+    assert "event=core_kernel kernel=numba" in (out / "companion.log").read_text()
     for name in ("quad.tlog", "companion.tlog"):
         assert (out / name).stat().st_size > 100_000
     assert "sockets" in (out / "report.md").read_text()
