@@ -21,6 +21,11 @@ paper's simulation evidently did (``"paper"``: the jump of its Fig. 4c).
 
 The core is pure: time is an argument, no I/O, no clock, no RNG; state is an explicit value
 (:class:`CoreState`) that the class :class:`CompanionCore` only holds for convenience.
+
+:func:`step_numpy` is the reference, every step above in its module's numpy function. With
+``CoreParams.kernel = "numba"`` (the companion process) :func:`step` hands the steady ticks of
+a batch of one (:func:`fast_path_applies`) to the compiled copy in
+:mod:`companion.core.fastcore`, equal up to round-off; the other ticks stay numpy's.
 """
 
 from __future__ import annotations

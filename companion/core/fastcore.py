@@ -3,8 +3,8 @@
 :func:`companion.core.core.step_numpy` is the readable reference: numpy, vectorised over the
 batch, every paper equation in one function. At a batch of one — the companion on a vehicle —
 it is about a hundred numpy calls on arrays of 2 to 15 numbers, 100 µs back to back and 200–300
-µs in the companion's loop (cold caches between ticks). This module computes exactly the same
-tick for the common case, the *steady* tick (:func:`companion.core.core.fast_path_applies`):
+µs in the companion's loop (cold caches between ticks). This module computes the same tick
+for the common case, the *steady* tick (:func:`companion.core.core.fast_path_applies`):
 no role switch, no pre-mission hold, no rejoin fading, not the ``method_28`` variant. Written
 out element by element and compiled with numba, it mirrors, in order:
 
@@ -30,7 +30,9 @@ Equal to the reference up to round-off, not bit for bit: sums of products are ta
 (numpy's einsum may group them otherwise), no FMA contraction (fastmath off), sin/cos/atan2 are
 the C library's (numpy's SIMD arctan2 and its complex exp may differ by one ulp), and the ESO's
 yaw wrap ``angle(exp(1j·e))`` is written ``atan2(sin e, cos e)`` as in :mod:`sitl.fastworld`.
-Measured: ≤ 2e-14 on 10⁴ ticks of the circle (tests/test_fastcore.py).
+Measured: ≤ 8.4e-14 relative (state and outputs) over the recorded trajectories of
+tests/test_fastcore.py; the 100 s circle in closed loop on the kernel, in-process, keeps its
+quad setpoints within 2.2e-14 m of the numpy run's.
 
 Everything else — the switch ticks and their resets, ``hold_follower``, ``method_28``, a
 rejoin in progress, batches of more than one, batched parameters — stays with the numpy step,
