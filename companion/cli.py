@@ -12,6 +12,7 @@ import logging
 import os
 import signal
 import sys
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -189,8 +190,10 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         core = cc.CompanionCore(cp)
         if core.design.fast is not None:   # load (or compile) it now, not on the first tick
             from companion.core import fastcore
+            t0 = time.perf_counter()
+            fastcore.compile_now()
             logging.getLogger("skyleash.companion").info(
-                "event=core_kernel kernel=numba load_s=%.2f", fastcore.compile_now())
+                "event=core_kernel kernel=numba load_s=%.2f", time.perf_counter() - t0)
         signing = None
         if args.signing_key is not None:
             from companion.mavlink_signing import LinkSigning

@@ -192,12 +192,9 @@ def tick(fc: FastCore, eso_x: F64, eso_u: F64, run_eso: bool, att: F64, rates: F
     return out
 
 
-def compile_now() -> float:
+def compile_now() -> None:
     """Compile (or load) the kernel now for the companion's array layouts, e.g. at start-up
-    or before timing; returns the seconds it took."""
-    import time
-
-    t0 = time.perf_counter()
+    or before timing (the core reads no clock: the caller times it)."""
     z = np.zeros
 
     def ro(shape: int | tuple[int, ...]) -> F64:   # pack's arrays are read-only: own type
@@ -205,12 +202,11 @@ def compile_now() -> float:
         a.setflags(write=False)
         return a
 
-    for n_u in (3, 4):
-        _kernel()(z((1, 15)), z((1, n_u)), True, z((1, 3)), z((1, 3)), z((1, 3)), z((1, 3)),
-                  z(1), z((1, 2)), z((1, 2, 2)), z((1, 2, 2)), z((1, 2, 3)), z((1, 2)), z(1),
-                  z((1, 7)), 0, ro((15, 15)), ro((15, n_u)), ro((15, 12)), ro((3, 3)),
-                  ro((3, 2)), ro((2, 2)), ro((2, 2)), ro(N_PAR), ro(N_FLAGS))
-    return time.perf_counter() - t0
+    # one signature serves both ESO models (n_u = 3 or 4 is a shape, not a type)
+    _kernel()(z((1, 15)), z((1, 3)), True, z((1, 3)), z((1, 3)), z((1, 3)), z((1, 3)), z(1),
+              z((1, 2)), z((1, 2, 2)), z((1, 2, 2)), z((1, 2, 3)), z((1, 2)), z(1), z((1, 7)),
+              0, ro((15, 15)), ro((15, 3)), ro((15, 12)), ro((3, 3)), ro((3, 2)), ro((2, 2)),
+              ro((2, 2)), ro(N_PAR), ro(N_FLAGS))
 
 
 def _tick_kernel(eso_x: F64, eso_u: F64, run_eso: bool, att: F64, rates: F64, pos: F64,

@@ -89,7 +89,8 @@ def _spaced_us(fn: Callable[[], None], calls: int = 1000, gap_s: float = 0.0025
 
 
 def _compile_seconds(cache_dir: str) -> float:
-    code = "import companion.core.fastcore as f; print(f.compile_now())"
+    code = ("import time; import companion.core.fastcore as f; t0 = time.perf_counter(); "
+            "f.compile_now(); print(time.perf_counter() - t0)")
     env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          check=True)
