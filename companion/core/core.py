@@ -98,10 +98,11 @@ class CoreParams:
     """Who computes the steady ticks (:func:`fast_path_applies`) at a batch of one: the numpy
     reference (:func:`step_numpy`) or its compiled copy (:mod:`companion.core.fastcore`, equal
     up to round-off; every other tick is numpy's either way). Measured
-    (tools/bench/bench_core.py, 2 cores shared with another job, load ≈ 1.7): a steady tick
-    95 µs in numpy against 12 µs compiled back to back, 189 µs against 41 µs (median) with
-    a 2.5 ms sleep before each tick as in the companion's lockstep loop; the kernel call
-    itself 4 µs, its first compile 1.8 s, a later process's cached load 0.26 s.
+    (tools/bench/bench_core.py, 2 cores shared with another job, two runs at load averages
+    1.7 and 2.4): a steady tick 95–104 µs in numpy against 12–13.5 µs compiled back to back,
+    189–275 µs against 41–59 µs (median) with a 2.5 ms sleep before each tick as in the
+    companion's lockstep loop; the kernel call itself 4–5 µs, its first compile 1.8–2.0 s, a
+    later process's cached load 0.26–0.30 s.
 
     "numpy" by default all the same, to keep the in-process results' bit-for-bit identities:
     a sweep's batch (numpy: batch > 1) equals its single runs exactly (the spot checks of
@@ -110,8 +111,9 @@ class CoreParams:
     2e-14 m apart, RMS 0.13502636920037345 vs …33 m). (Tried with "numba" as the
     default: the golden traces, float32 on the wire, and tests/test_sweep.py, atol 1e-9,
     still pass.) The in-process loop, experiments and sweeps run the reference; the companion
-    process selects "numba" (companion/cli.py, where its compute per tick measured median
-    227 → 99 µs in tools/bench/bench_loop.py; ``core.kernel = "numpy"`` in ``--params``
+    process selects "numba" (companion/cli.py, where its compute per tick, median in
+    tools/bench/bench_loop.py, went 227 → 93 µs at load ≈ 1, 249–282 → 85–99 µs at load 2–5;
+    ``core.kernel = "numpy"`` in ``--params``
     turns it back), whose setpoints over sockets differ from the in-process loop's by
     round-off (≤ 1e-12 relative per tick, tests/test_fastcore.py) on top of the link's
     differences (tests/test_run_e2e.py: within 2 %)."""
