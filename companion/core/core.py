@@ -21,6 +21,11 @@ paper's simulation evidently did (``"paper"``: the jump of its Fig. 4c).
 
 The core is pure: time is an argument, no I/O, no clock, no RNG; state is an explicit value
 (:class:`CoreState`) that the class :class:`CompanionCore` only holds for convenience.
+
+:func:`step_numpy` is the reference, every step above in its module's numpy function. With
+``CoreParams.kernel = "numba"`` (the companion process) :func:`step` hands the steady ticks of
+a batch of one (:func:`fast_path_applies`) to the compiled copy in
+:mod:`companion.core.fastcore`, equal up to round-off; the other ticks stay numpy's.
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from companion.core import admittance, eso, estimators, method28, rover
+from companion.core import admittance, eso, estimators, fastcore, method28, rover
 from companion.core.model import F64
 from companion.core.params import (
     AdmittanceParams,
@@ -89,6 +94,29 @@ class CoreParams:
     (0.3–0.7 m on the obstacle course, which the LQR answers with a lurch). 2 s keeps the
     extra speed at 1.5·offset/T ≈ 0.5 m/s for the largest offset seen (0.68 m). 0: step at
     once (the paper; also ``handover="paper"``)."""
+    kernel: Literal["numpy", "numba"] = "numpy"
+    """Who computes the steady ticks (:func:`fast_path_applies`) at a batch of one: the numpy
+    reference (:func:`step_numpy`) or its compiled copy (:mod:`companion.core.fastcore`, equal
+    up to round-off; every other tick is numpy's either way). Measured
+    (tools/bench/bench_core.py, 2 cores shared with another job, two runs at load averages
+    1.7 and 2.4): a steady tick 95–104 µs in numpy against 12–13.5 µs compiled back to back,
+    189–275 µs against 41–59 µs (median) with a 2.5 ms sleep before each tick as in the
+    companion's lockstep loop; the kernel call itself 4–5 µs, its first compile 1.8–2.0 s, a
+    later process's cached load 0.26–0.30 s.
+
+    "numpy" by default all the same, to keep the in-process results' bit-for-bit identities:
+    a sweep's batch (numpy: batch > 1) equals its single runs exactly (the spot checks of
+    tools/bench/bench_sweep.py, max |Δ| = 0; :func:`companion.core.eso._rowwise`), which
+    single runs on the kernel would turn into round-off (the 100 s circle in-process: setpoints
+    2e-14 m apart, RMS 0.13502636920037345 vs …33 m). (Tried with "numba" as the
+    default: the golden traces, float32 on the wire, and tests/test_sweep.py, atol 1e-9,
+    still pass.) The in-process loop, experiments and sweeps run the reference; the companion
+    process selects "numba" (companion/cli.py, where its compute per tick, median in
+    tools/bench/bench_loop.py, went 227 → 93 µs at load ≈ 1, 249–282 → 85–99 µs at load 2–5;
+    ``core.kernel = "numpy"`` in ``--params``
+    turns it back), whose setpoints over sockets differ from the in-process loop's by
+    round-off (≤ 1e-12 relative per tick, tests/test_fastcore.py) on top of the link's
+    differences (tests/test_run_e2e.py: within 2 %)."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -96,6 +124,9 @@ class CoreParams:
                                  f"got {self.variant!r}")
         if self.handover not in ("bumpless", "paper"):
             raise ParameterError("CoreParams.handover must be 'bumpless' or 'paper'")
+        if self.kernel not in ("numpy", "numba"):
+            raise ParameterError(f"CoreParams.kernel must be 'numpy' or 'numba', "
+                                 f"got {self.kernel!r}")
         _check("CoreParams.control_dt_s", self.control_dt_s, positive=True)
         _check("CoreParams.rover_position_gain_1_s", self.rover_position_gain_1_s, nonneg=True)
         _check("CoreParams.leader_rejoin_s", self.leader_rejoin_s, nonneg=True)
@@ -178,14 +209,31 @@ class CoreDesign:
     eso: eso.EsoDesign
     adm: admittance.AdmittanceDesign
     m28: method28.Method28Design
+    fast: fastcore.FastCore | None = None
+    """The design packed for the compiled steady tick (``kernel="numba"``, one parameter set,
+    not ``method_28``), else None: every tick is numpy's."""
 
 
 def design(params: CoreParams) -> CoreDesign:
-    """All start-up computation: observer gain, exact discretisations."""
+    """All start-up computation: observer gain, exact discretisations (and, with
+    ``kernel="numba"``, their packing for the kernel; nothing is compiled here)."""
     dt = params.control_dt_s
-    return CoreDesign(params=params, eso=eso.design(params.quad, params.eso, dt),
-                      adm=admittance.design(params.admittance, dt),
-                      m28=method28.design(params.method28, dt))
+    d_eso = eso.design(params.quad, params.eso, dt)
+    d_adm = admittance.design(params.admittance, dt)
+    fast = None
+    if params.kernel == "numba" and params.variant != "method_28":
+        try:
+            fast = fastcore.pack(
+                params.quad, params.tether, params.rover, params.eso, params.estimator, d_eso,
+                d_adm, control_dt_s=dt,
+                with_velocity=params.variant == "with_velocity_estimation",
+                velocity_feedforward=params.quad_velocity_feedforward,
+                rover_position_gain_1_s=params.rover_position_gain_1_s,
+                rover_allow_reverse=params.rover_allow_reverse)
+        except ValueError:   # batched parameters: a batch runs on numpy anyway
+            fast = None
+    return CoreDesign(params=params, eso=d_eso, adm=d_adm,
+                      m28=method28.design(params.method28, dt), fast=fast)
 
 
 def _fade(age_s: F64, duration_s: float) -> tuple[F64, F64]:
@@ -237,7 +285,71 @@ def initial_state(d: CoreDesign, inp: CoreInputs, now_s: float) -> CoreState:
 
 def step(state: CoreState, inp: CoreInputs, now_s: float,
          d: CoreDesign) -> tuple[CoreState, CoreOutputs]:
-    """One control tick (module docstring). ``now_s`` [s] is the tick's time."""
+    """One control tick (module docstring). ``now_s`` [s] is the tick's time.
+
+    :func:`step_numpy` computes it, except a steady tick with ``kernel="numba"``
+    (:func:`fast_path_applies`), which the compiled kernel computes (equal up to round-off)."""
+    if d.fast is not None and fast_path_applies(state, inp, d):
+        return _step_fast(state, inp, now_s, d, d.fast)
+    return step_numpy(state, inp, now_s, d)
+
+
+def fast_path_applies(state: CoreState, inp: CoreInputs, d: CoreDesign) -> bool:
+    """The tick is a steady one the kernel computes: the design is packed (``kernel="numba"``,
+    one parameter set, not ``method_28``), a batch of one, no role switch, no
+    ``hold_follower``, no rejoin in progress. The ESO may run on stamped samples
+    (:func:`companion.core.eso.resequence` stays numpy; the rest goes through the kernel)."""
+    return (d.fast is not None and not inp.hold_follower and state.rejoin_offset is None
+            and inp.role.shape == (1,) and state.role.shape == (1,)
+            and inp.role[0] == state.role[0])
+
+
+def _step_fast(state: CoreState, inp: CoreInputs, now_s: float, d: CoreDesign,
+               fc: fastcore.FastCore) -> tuple[CoreState, CoreOutputs]:
+    """:func:`step_numpy` of a steady tick (:func:`fast_path_applies`) by the kernel; the new
+    state and the outputs are views of the kernel's one fresh output array."""
+    q = inp.quad
+    eso_log = state.eso_log
+    eso_x = state.eso_x
+    run_eso = True
+    if inp.quad_samples is not None and d.params.eso.resequence_window_s > 0.0:
+        eso_log = eso.resequence(eso_log or eso.SampleLog(), inp.quad_samples, d.eso,
+                                 d.params.quad, d.params.eso, float(q.thrust_norm[0]))
+        if eso_log.post:
+            eso_x = eso_log.post[-1][1][None]
+        run_eso = False
+    est = state.est
+    buf = fastcore.tick(fc, eso_x, state.eso_u, run_eso, q.att_rad, q.rates_rad_s, q.pos_m,
+                        q.vel_m_s, q.thrust_norm, est.lowpass, est.kf_x, est.kf_p, state.adm,
+                        inp.rover.pos_m, inp.rover.yaw_rad, inp.quad_mission,
+                        int(inp.role[0]))
+    role = inp.role.copy()
+    quad_sp = buf[None, fastcore.O_QUAD_SP:fastcore.O_QUAD_SP + 7]
+    leader_pos = buf[None, fastcore.O_LEADER_POS:fastcore.O_LEADER_POS + 2]
+    leader_vel = buf[None, fastcore.O_LEADER_VEL:fastcore.O_LEADER_VEL + 2]
+    new_state = CoreState(
+        eso_x=buf[None, fastcore.O_ESO_X:fastcore.O_ESO_X + 15],
+        eso_u=buf[None, fastcore.O_ESO_U:fastcore.O_ESO_U + fc.n_u],
+        adm=buf[fastcore.O_ADM:fastcore.O_ADM + 6].reshape(1, 2, 3),
+        est=estimators.EstimatorState(
+            lowpass=buf[None, fastcore.O_LOWPASS:fastcore.O_LOWPASS + 2],
+            kf_x=buf[fastcore.O_KF_X:fastcore.O_KF_X + 4].reshape(1, 2, 2),
+            kf_p=buf[fastcore.O_KF_P:fastcore.O_KF_P + 4].reshape(1, 2, 2)),
+        m28=state.m28, role=role, quad_sp=quad_sp, t_s=now_s, eso_log=eso_log)
+    out = CoreOutputs(quad_setpoint=quad_sp,
+                      rover_cmd=buf[None, fastcore.O_ROVER_CMD:fastcore.O_ROVER_CMD + 2],
+                      rover_cmd_active=role == QUAD_LEADS,
+                      force_on_quad_n=buf[None, fastcore.O_ESO_X + 12:fastcore.O_ESO_X + 15],
+                      leader_pos_m=leader_pos, leader_vel_m_s=leader_vel,
+                      follower_ref_m=buf[None, fastcore.O_REF:fastcore.O_REF + 2],
+                      role=role.copy())
+    return new_state, out
+
+
+def step_numpy(state: CoreState, inp: CoreInputs, now_s: float,
+               d: CoreDesign) -> tuple[CoreState, CoreOutputs]:
+    """One control tick in numpy, any batch (module docstring): the reference, every equation
+    in its module's function."""
     p = d.params
     q = inp.quad
     role = inp.role
@@ -361,4 +473,4 @@ class CompanionCore:
 
 
 __all__ = ["VARIANTS", "CompanionCore", "CoreDesign", "CoreInputs", "CoreOutputs", "CoreParams",
-           "CoreState", "design", "initial_state", "step"]
+           "CoreState", "design", "fast_path_applies", "initial_state", "step", "step_numpy"]
