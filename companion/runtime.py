@@ -582,8 +582,9 @@ class Runtime:
         ATTITUDE's time. The SITL publishes it a tick ahead (``RoverNode.early_odometry``), so
         it is normally here already; else it is waited for over Zenoh, the slower path (at
         most :data:`LOCKSTEP_ODOM_WAIT_S` of wall time). Only while the pairing works: after
-        one miss (a stalled link, a rover on another clock) the next ticks take the newest
-        sample without waiting, until a stamp matches again."""
+        one miss (a stalled link, a rover on another clock) the next ticks do not wait, until
+        a stamp matches again. A missed tick takes the newest sample not after it (the next
+        tick's may be in already), or on another clock the newest."""
         target = time_boot_ms * 1_000_000
         hit = self.rover.at_stamp(target, LOCKSTEP_ODOM_MATCH_NS)
         if hit is None and self._odom_each_tick and self.rover.odom is not None:
@@ -594,8 +595,13 @@ class Runtime:
                 hit = self.rover.at_stamp(target, LOCKSTEP_ODOM_MATCH_NS)
             if hit is None:
                 self.stats.odom_waits_missed += 1
+                log.debug("event=odom_pairing_miss time_boot_ms=%d newest_stamp_ns=%d",
+                          time_boot_ms, self.rover.odom.stamp_ns if self.rover.odom else -1)
         self._odom_each_tick = hit is not None
-        self._tick_odom = hit
+        # missed: the newest sample not after the tick (the SITL's next one may be in), if
+        # the clocks agree at all; else the newest
+        self._tick_odom = hit if hit is not None else self.rover.at_or_before(
+            target + LOCKSTEP_ODOM_MATCH_NS)
 
     _odom_each_tick = True
     _tick_odom: OdomSample | None = None

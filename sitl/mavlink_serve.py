@@ -248,6 +248,11 @@ class ServeStats:
     """Wall time of the ticks run engaged in lockstep (the loop's own speed, without the
     real-time phases before the client answers)."""
     lockstep_sim_s: float = 0.0
+    zenoh_waits: int = 0
+    """Lockstep ticks that waited for something over Zenoh (a reply, a cmd_vel)."""
+    zenoh_wait_timeouts: int = 0
+    """... of which the wait ran out (:data:`LOCKSTEP_REPLY_WAIT_S`): the tick went on
+    without it, and what it waited for lands a tick late."""
 
 
 class Server:
@@ -424,8 +429,12 @@ class Server:
         waiting = [w for w in awaiting if w() > 0]
         if not waiting:
             return
+        self.stats.zenoh_waits += 1
         until = time.monotonic() + LOCKSTEP_REPLY_WAIT_S
-        while any(w() > 0 for w in waiting) and time.monotonic() < until:
+        while any(w() > 0 for w in waiting):
+            if time.monotonic() >= until:
+                self.stats.zenoh_wait_timeouts += 1
+                return
             time.sleep(50e-6)
 
     def _advance(self) -> None:
@@ -528,7 +537,8 @@ class Server:
         return (f"{st.sim_s:.2f} s simulated in {st.wall_s:.2f} s wall (real-time factor "
                 f"{rtf:.2f}); in lockstep {st.lockstep_sim_s:.2f} s simulated in "
                 f"{st.lockstep_wall_s:.2f} s wall (real-time factor {lrtf:.2f}); {st.ticks} "
-                f"ticks, {st.overruns} overruns, rx {st.rx}, tx {st.tx}, "
+                f"ticks, {st.overruns} overruns, Zenoh waits {st.zenoh_waits} "
+                f"({st.zenoh_wait_timeouts} ran out), rx {st.rx}, tx {st.tx}, "
                 f"bad frames {bad}, lockstep timeouts {st.lockstep_timeouts}, refusals "
                 f"{sum(refused.values())} {refused}, gate {self.ap.gate.summary()}, "
                 f"unknown ids {unknown} (none acted on)" + self._signing_summary())

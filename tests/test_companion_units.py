@@ -620,6 +620,11 @@ def test_lockstep_odometry_is_paired_with_the_attitude_by_stamp():
     assert Runtime._odom(r).odom.pos_m[0, 0] == 1.0 and late.polls == 2
     assert r.stats.odom_waits_missed == 0
 
+    ahead = _LateRover([_odom_sample(980_000_000, 0.0), _odom_sample(1_020_000_000, 2.0)])
+    r = rt(ahead)                                # the tick's own lost: not the next one
+    Runtime._await_odometry(r, 1000)
+    assert r.stats.odom_waits_missed == 1 and Runtime._odom(r).odom.pos_m[0, 0] == 0.0
+
     wall = _LateRover([_odom_sample(1_765_000_000_000_000_000, 5.0)])   # a wall-clock rover
     r = rt(wall)
     Runtime._await_odometry(r, 1000)
