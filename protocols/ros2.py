@@ -308,6 +308,17 @@ def encode_twist(cmd: TwistCmd) -> bytes:
 
     Raises :class:`LocalProtocolError` if any component is NaN or infinite.
     """
+    if _fast_encodable(0, (), (cmd.linear_flu_m_s, cmd.angular_flu_rad_s)):
+        try:   # the struct path (see above the Odometry codec): header, then 6 float64
+            return CDR_HEADER_LE + _TWIST_DOUBLES.pack(*cmd.linear_flu_m_s,
+                                                       *cmd.angular_flu_rad_s)
+        except (struct.error, TypeError):
+            pass   # not three numbers each: the checked path says why
+    return _encode_twist_rosbags(cmd)
+
+
+def _encode_twist_rosbags(cmd: TwistCmd) -> bytes:
+    """:func:`encode_twist` through rosbags' serialiser, with every check."""
     return _serialize(_twist_ros(cmd), TWIST)
 
 
@@ -338,7 +349,7 @@ def _encode_twist_stamped_rosbags(cmd: TwistStampedCmd) -> bytes:
 
 # --- the per-tick messages: fixed layouts after their strings --------------------------------
 #
-# nav_msgs/Odometry and geometry_msgs/TwistStamped go out every tick and are decoded every tick
+# nav_msgs/Odometry and geometry_msgs/Twist(Stamped) go out every tick and are decoded every tick
 # on the loop's critical path; rosbags' generated (de)serialisers build and walk a nested
 # message object per field for them (4-6x the time of the struct paths below).  Their
 # little-endian CDR is fixed but for the frame ids: header (sec int32, nanosec uint32,
@@ -589,7 +600,17 @@ def decode_twist(data: bytes | bytearray | memoryview, key: str = "") -> TwistCm
     Raises :class:`RemoteProtocolError` (with ``key``) for a bad header, any other length,
     or a non-finite component.
     """
-    return _twist_ours(cast("jazzy.geometry_msgs__msg__Twist", _decode(data, TWIST, key)), key)
+    raw = bytes(data)
+    if len(raw) == 4 + _TWIST_DOUBLES.size and raw[:4] == CDR_HEADER_LE:   # the struct path
+        d = _TWIST_DOUBLES.unpack_from(raw, 4)
+        if all(map(math.isfinite, d)):
+            return TwistCmd(linear_flu_m_s=(d[0], d[1], d[2]), angular_flu_rad_s=(d[3], d[4], d[5]))
+    return _decode_twist_rosbags(raw, key)
+
+
+def _decode_twist_rosbags(raw: bytes, key: str) -> TwistCmd:
+    """:func:`decode_twist` through rosbags' deserialiser, with every check."""
+    return _twist_ours(cast("jazzy.geometry_msgs__msg__Twist", _decode(raw, TWIST, key)), key)
 
 
 def decode_twist_stamped(data: bytes | bytearray | memoryview, key: str = "") -> TwistStampedCmd:

@@ -788,11 +788,28 @@ def test_twist_stamped_struct_path_is_rosbags_byte_for_byte(stamp: int, frame: s
     assert ros2._decode_twist_stamped_rosbags(raw, "k") == cmd == ros2.decode_twist_stamped(raw)
 
 
+@settings(max_examples=300, deadline=None)
+@given(v=st.lists(_FINITE, min_size=6, max_size=6))
+def test_twist_struct_path_is_rosbags_byte_for_byte(v: list[float]) -> None:
+    cmd = ros2.TwistCmd(linear_flu_m_s=tuple(v[0:3]), angular_flu_rad_s=tuple(v[3:6]))
+    raw = ros2.encode_twist(cmd)
+    assert raw == ros2._encode_twist_rosbags(cmd)
+    assert ros2._decode_twist_rosbags(raw, "k") == cmd == ros2.decode_twist(raw)
+
+
 def _outcome(fn: Callable[[], Any]) -> Any:
     try:
         return fn()
     except RemoteProtocolError as e:
         return ("refused", e.reason)
+
+
+def _twist_fast(raw: bytes) -> Any:
+    """What decode_twist's struct path accepts (None: it hands the bytes on)."""
+    if len(raw) != 52 or raw[:4] != ros2.CDR_HEADER_LE:
+        return None
+    d = struct.unpack_from("<6d", raw, 4)
+    return d if all(map(math.isfinite, d)) else None
 
 
 @settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -809,7 +826,9 @@ def test_struct_decoders_accept_nothing_rosbags_would_not(data: Any) -> None:
              ros2._decode_odometry_rosbags, ros2.decode_odometry),
             (ros2.encode_twist_stamped(cmd),
              lambda b: ros2._cdr_fast_parse_le(b, 1, ros2._TWIST_DOUBLES),
-             ros2._decode_twist_stamped_rosbags, ros2.decode_twist_stamped)):
+             ros2._decode_twist_stamped_rosbags, ros2.decode_twist_stamped),
+            (ros2.encode_twist(cmd.twist), _twist_fast,
+             ros2._decode_twist_rosbags, ros2.decode_twist)):
         b = bytearray(raw)
         for _ in range(data.draw(st.integers(0, 4))):
             b[data.draw(st.integers(0, len(b) - 1))] = data.draw(st.integers(0, 255))
