@@ -14,6 +14,7 @@ Frames: everything here is the paper's ENU/FLU; the MAVLink adapter converts to 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -21,7 +22,7 @@ from companion.core import model as m
 from companion.core.model import F64
 from companion.core.params import WorldParams
 from companion.core.telemetry import QuadTelemetry, RoverOdometry
-from sitl import sense, world
+from sitl import rover, sense, world
 from sitl.faults import WorldFaults
 from sitl.loop import N_NOISE_QUAD, N_NOISE_ROVER, NoiseStream
 
@@ -159,23 +160,60 @@ class WorldHost:
         the same sample, drawn once, as :func:`sitl.loop.run` draws it once per tick."""
         if self._telemetry is None:
             draws = self._noise.next() if self._noise is not None else None
-            q = sense.quad_telemetry(self.x, self.setpoint[None], self.model,
-                                     None if draws is None else draws[:, :N_NOISE_QUAD])
-            r = sense.rover_telemetry(self.x, self.model,
-                                      None if draws is None else draws[:, N_NOISE_QUAD:])
+            c = self._batch1()
+            if c is None:   # a batched model: only the numpy reference applies
+                q = sense.quad_telemetry(self.x, self.setpoint[None], self.model,
+                                         None if draws is None else draws[:, :N_NOISE_QUAD])
+                r = sense.rover_telemetry(self.x, self.model,
+                                          None if draws is None else draws[:, N_NOISE_QUAD:])
+            else:           # the same bits on floats (sitl/sense.py, batch 1)
+                row = self.x[0].tolist()
+                d = None if draws is None else draws[0].tolist()
+                q = sense.quad_telemetry_1(row, self.setpoint.tolist(), c,
+                                           None if d is None else d[:N_NOISE_QUAD])
+                r = sense.rover_telemetry_1(row, c, None if d is None else d[N_NOISE_QUAD:])
             self._telemetry = (q, r)
         return self._telemetry
+
+    def _batch1(self) -> sense.Batch1 | None:
+        """:func:`sitl.sense.batch1` of the current model, derived once per model."""
+        if self._batch1_of is not self.model:
+            self._batch1_c = sense.batch1(self.model)
+            self._batch1_of = self.model
+        return self._batch1_c
+
+    _batch1_of: world.WorldModel | None = None
+    _batch1_c: sense.Batch1 | None = None
 
     _telemetry: tuple[QuadTelemetry, RoverOdometry] | None = None
 
     def truth(self) -> Truth:
-        f = world.tether_force_on_quad_n(self.x, self.model if self.faults is None
-                                         else self.faults.model_at(self.t_s, self.model))[0]
-        qp = self.x[0, world.QUAD_POS]
-        rp = world.rover_attach_m(self.x)[0]
-        return Truth(tether_force_on_quad_n=f, tether_length_m=float(np.linalg.norm(qp - rp)),
-                     rover_pose=self.x[0, world.ROVER.start:world.ROVER.start + 3].copy(),
-                     quad_pos_m=qp.copy())
+        """The tick's ground truth: :func:`sitl.world.tether_force_on_quad_n` and the tether's
+        length, on floats in numpy's order (the same bits: tests/test_sense_fast.py)."""
+        wm = self.model if self.faults is None else self.faults.model_at(self.t_s, self.model)
+        if self._tether_of is not wm:
+            tp = wm.params.tether
+            self._tether_c = (float(np.asarray(tp.stiffness_n_m).reshape(-1)[0]),
+                              float(np.asarray(tp.rest_length_m).reshape(-1)[0]))
+            self._tether_of = wm
+        xs = self.x[0].tolist()
+        r0 = world.ROVER.start
+        qp = [xs[m.X], xs[m.Y], xs[m.Z]]
+        # tether.tension_n: rover attachment (x, y, 0), length by add.reduce (in turn)
+        d = [qp[0] - xs[r0 + rover.RX], qp[1] - xs[r0 + rover.RY], qp[2] - 0.0]
+        length = math.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2])
+        k, l0 = self._tether_c
+        stretch = length - l0
+        tension = k * stretch if stretch >= 0.0 else 0.0   # eq. 39
+        f = [-tension * (v / length) for v in d] if length > 0 else [-tension * 0.0] * 3
+        dv = np.array(d)
+        # np.linalg.norm of a vector is sqrt(dot): BLAS's order, not add.reduce's
+        return Truth(tether_force_on_quad_n=np.array(f),
+                     tether_length_m=math.sqrt(float(dv.dot(dv))),
+                     rover_pose=np.array(xs[r0:r0 + 3]), quad_pos_m=np.array(qp))
+
+    _tether_of: world.WorldModel | None = None
+    _tether_c: tuple[float, float] = (0.0, 0.0)
 
     @property
     def quad_state(self) -> F64:

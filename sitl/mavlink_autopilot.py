@@ -30,7 +30,7 @@ import logging
 import math
 import struct
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -204,6 +204,25 @@ def _rot_to_quat(r: F64) -> F64:
     return qa if qa[0] >= 0 else -qa
 
 
+def _rot_to_quat_rows(r: Sequence[Sequence[float]]) -> F64:
+    """:func:`_rot_to_quat` of a matrix given as rows of floats, the same bits (np.trace of a
+    3×3 sums the diagonal in turn)."""
+    tr = (r[0][0] + r[1][1]) + r[2][2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [0.25 * s, (r[2][1] - r[1][2]) / s, (r[0][2] - r[2][0]) / s, (r[1][0] - r[0][1]) / s]
+    elif r[0][0] > r[1][1] and r[0][0] > r[2][2]:
+        s = 2.0 * math.sqrt(1.0 + r[0][0] - r[1][1] - r[2][2])
+        q = [(r[2][1] - r[1][2]) / s, 0.25 * s, (r[0][1] + r[1][0]) / s, (r[0][2] + r[2][0]) / s]
+    elif r[1][1] > r[2][2]:
+        s = 2.0 * math.sqrt(1.0 + r[1][1] - r[0][0] - r[2][2])
+        q = [(r[0][2] - r[2][0]) / s, (r[0][1] + r[1][0]) / s, 0.25 * s, (r[1][2] + r[2][1]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + r[2][2] - r[0][0] - r[1][1])
+        q = [(r[1][0] - r[0][1]) / s, (r[0][2] + r[2][0]) / s, (r[1][2] + r[2][1]) / s, 0.25 * s]
+    return np.array(q if q[0] >= 0 else [-v for v in q])
+
+
 @dataclasses.dataclass(frozen=True)
 class Snapshot:
     """One tick's estimator output, converted to the MAVLink frames (NED / FRD)."""
@@ -223,6 +242,48 @@ class Snapshot:
     @classmethod
     def from_telemetry(cls, t_s: float, tel: QuadTelemetry, home_enu_m: F64,
                        prev_vel_ned: F64 | None, dt: float, g: float) -> Snapshot:
+        """The snapshot of ``tel`` (batch 1). Computed on floats in the order of
+        :meth:`from_telemetry_reference` (the readable numpy form), the same bits
+        (tests/test_sense_fast.py): the frame changes T·R·D only permute and negate entries,
+        which is exact for a nonzero finite entry however BLAS sums; a zero entry (its sign
+        after the sum is BLAS's) or a non-finite one takes the reference."""
+        phi, theta, psi = tel.att_rad[0].tolist()
+        cf, sf = math.cos(phi), math.sin(phi)
+        ct, st = math.cos(theta), math.sin(theta)
+        cp, sp = math.cos(psi), math.sin(psi)
+        # m.rotation_zyx, then T_NED_ENU (swap rows 0 and 1, negate row 2) and D_FLU_FRD
+        # (negate columns 1 and 2)
+        r10, r11, r12 = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
+        r00, r01, r02 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
+        r20, r21, r22 = -st, sf * ct, cf * ct
+        rows = ((r10, -r11, -r12), (r00, -r01, -r02), (-r20, r21, r22))
+        if not all(v != 0.0 and math.isfinite(v) for row in rows for v in row):
+            return cls.from_telemetry_reference(t_s, tel, home_enu_m, prev_vel_ned, dt, g)
+        r_ned_frd = np.array(rows)
+        roll = math.atan2(rows[2][1], rows[2][2])
+        pitch = -math.asin(max(-1.0, min(1.0, rows[2][0])))
+        yaw = math.atan2(rows[1][0], rows[0][0])
+        hx, hy, hz = home_enu_m.tolist()
+        px, py, pz = tel.pos_m[0].tolist()
+        pos = frames.enu_to_ned_xyz((px - hx, py - hy, pz - hz))
+        vx, vy, vz = tel.vel_m_s[0].tolist()
+        vel = frames.enu_to_ned_xyz((vx, vy, vz))
+        if prev_vel_ned is None or dt <= 0:
+            acc = [0.0, 0.0, 0.0]
+        else:
+            acc = [(v - p) / dt for v, p in zip(vel, prev_vel_ned.tolist(), strict=True)]
+        # BLAS's matrix-vector product (its order and FMA are BLAS's): by numpy itself
+        f_frd = r_ned_frd.T @ np.array([acc[0] - 0.0, acc[1] - 0.0, acc[2] - g])
+        rx, ry, rz = tel.rates_rad_s[0].tolist()
+        return cls(t_s=t_s, pos_ned_m=np.array(pos), vel_ned_m_s=np.array(vel),
+                   rpy_ned_rad=np.array([roll, pitch, yaw]), q_ned_frd=_rot_to_quat_rows(rows),
+                   rates_frd_rad_s=np.array([rx, -ry, -rz]), accel_frd_m_s2=f_frd,
+                   thrust_norm=float(tel.thrust_norm[0]), r_ned_frd=r_ned_frd)
+
+    @classmethod
+    def from_telemetry_reference(cls, t_s: float, tel: QuadTelemetry, home_enu_m: F64,
+                                 prev_vel_ned: F64 | None, dt: float, g: float) -> Snapshot:
+        """:meth:`from_telemetry` in numpy (the reference it is tested against)."""
         phi, theta, psi = (float(v) for v in tel.att_rad[0])
         r_enu_flu = m.rotation_zyx(np.array(phi), np.array(theta), np.array(psi))
         r_ned_frd = _T_NED_ENU @ r_enu_flu @ _D_FLU_FRD
