@@ -217,11 +217,17 @@ def odom_covariances(p: RoverNodeParams, dt_s: float) -> tuple[tuple[float, ...]
 
     var_pos = max(p.position_sigma_m ** 2, VARIANCE_FLOOR)
     var_yaw = max(p.heading_sigma_rad ** 2, VARIANCE_FLOOR)
-    var_wz = max(2.0 * p.heading_sigma_rad ** 2 / dt_s ** 2, VARIANCE_FLOOR)
+    var_wz = odom_yaw_rate_variance(p, dt_s)
     u = UNMEASURED_VARIANCE
     pose = diag([var_pos, var_pos, u, u, u, var_yaw])
     twist = diag([VARIANCE_FLOOR, VARIANCE_FLOOR, u, u, u, var_wz])
     return pose, twist
+
+
+def odom_yaw_rate_variance(p: RoverNodeParams, dt_s: float) -> float:
+    """wz's variance [rad²/s²] in :func:`odom_covariances`: the one entry that depends on
+    ``dt_s`` (so the covariances are the same bytes whenever it is the same float)."""
+    return max(2.0 * p.heading_sigma_rad ** 2 / dt_s ** 2, VARIANCE_FLOOR)
 
 
 def nearest_obstacle_range_m(xy_m: np.ndarray, obstacles: Sequence[scn.Obstacle]) -> float:
@@ -550,10 +556,15 @@ class RoverCore:
             dt = now_s - self._prev_yaw[0]
             wz = frames.wrap_pi(yaw - self._prev_yaw[1]) / dt
         self._prev_yaw = (now_s, yaw)
-        if self._cov is None or self._cov[0] != dt:   # the same dt every tick at 50 Hz
-            self._cov = (dt, odom_covariances(self.params, dt))
+        # the covariances depend on dt only through wz's variance: rebuilt when that changes
+        # (dt, a difference of stamps, changes in its last bits from tick to tick at 50 Hz;
+        # the variance is the floor whatever dt with the heading noise off)
+        var_wz = odom_yaw_rate_variance(self.params, dt)
+        if self._cov is None or self._cov[0] != var_wz:
+            self._cov = (var_wz, odom_covariances(self.params, dt))
         pose_cov, twist_cov = self._cov[1]
-        q = frames.yaw_enu_to_quat_enu_flu(yaw)
+        half = 0.5 * yaw   # frames.yaw_enu_to_quat_enu_flu on a float (libm's cos/sin: numpy's)
+        q = (math.cos(half), 0.0, 0.0, math.sin(half))
         msg = ros2.OdometryMsg(
             stamp_ns=stamp, frame_id=self.params.odom_frame_id,
             child_frame_id=self.params.base_frame_id,
@@ -927,4 +938,5 @@ def _quietly(fn: Any) -> None:
 
 
 __all__ = ["BagRecorder", "CmdVelGate", "HostLike", "Outgoing", "RoverCore", "RoverNode",
-           "RoverNodeParams", "nearest_obstacle_range_m", "odom_covariances", "offered_qos"]
+           "RoverNodeParams", "nearest_obstacle_range_m", "odom_covariances",
+           "odom_yaw_rate_variance", "offered_qos"]

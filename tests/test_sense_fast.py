@@ -157,3 +157,31 @@ def test_quaternion_on_floats_is_numpys(att: list[float]) -> None:
     from companion.core import model as m
     r = m.rotation_zyx(*(np.array(a) for a in att))
     assert _bits(_rot_to_quat_rows(r.tolist())) == _bits(_rot_to_quat(r))
+
+
+@PROPS
+@given(st.floats(-10.0, 10.0), st.floats(0.0, 0.05), st.lists(st.floats(-1e-9, 1e-9),
+                                                              min_size=4, max_size=4))
+def test_rover_odometry_payload_is_the_references(yaw: float, heading_sigma: float,
+                                                  jitter: list[float]) -> None:
+    """RoverCore._odometry (covariances rebuilt only when wz's variance changes, the
+    quaternion on floats) encodes the bytes the reference functions give, tick after tick
+    with the stamps' differences jittered in their last bits."""
+    from protocols import frames, ros2
+    from sitl.rover_node import RoverCore, RoverNodeParams, odom_covariances
+    core = RoverCore(HOSTS[0], RoverNodeParams(heading_sigma_rad=heading_sigma))
+    for k, j in enumerate(jitter):
+        now = 0.02 * (k + 1) + j
+        prev = core._prev_yaw
+        out = core._odometry(now, 7, np.array([1.0, -2.0]), yaw + 0.1 * k, 0.4)
+        dt = 0.02 if prev is None else now - prev[0]
+        wz = 0.0 if prev is None else frames.wrap_pi(yaw + 0.1 * k - prev[1]) / dt
+        pose_cov, twist_cov = odom_covariances(core.params, dt)
+        ref = ros2.OdometryMsg(
+            stamp_ns=7, frame_id=core.params.odom_frame_id,
+            child_frame_id=core.params.base_frame_id, position_enu_m=(1.0, -2.0, 0.0),
+            orientation_enu_flu_wxyz=ros2.quat_wxyz(frames.yaw_enu_to_quat_enu_flu(
+                yaw + 0.1 * k)),
+            linear_flu_m_s=(0.4, 0.0, 0.0), angular_flu_rad_s=(0.0, 0.0, wz),
+            pose_covariance=pose_cov, twist_covariance=twist_cov)
+        assert out.payload == ros2.encode_odometry(ref)
