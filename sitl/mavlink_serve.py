@@ -434,6 +434,9 @@ class Server:
         while any(w() > 0 for w in waiting):
             if time.monotonic() >= until:
                 self.stats.zenoh_wait_timeouts += 1
+                log.info("lockstep: waited %.0f ms for Zenoh at t=%.3f s in vain (%s)",
+                          LOCKSTEP_REPLY_WAIT_S * 1e3, self.t_s,
+                          ", ".join(getattr(w, "__name__", "?") for w in waiting if w() > 0))
                 return
             time.sleep(50e-6)
 

@@ -784,9 +784,25 @@ class RoverNode:
         if not self._cmd_each_tick:
             return 0
         self._take_cmd_vel()
-        return 0 if self._cmd_in else 1
+        if self._cmd_in or self._lead_granted():
+            return 0
+        return 1
 
     _cmd_each_tick = False
+
+    def _lead_granted(self) -> bool:
+        """A reply not taken in yet grants the rover the lead: the companion has stopped
+        commanding it (the tick's cmd_vel will not come; one taken now would be refused as
+        the leader's anyway), so the serve loop does not wait for it in vain."""
+        for payload in self._replies:
+            try:
+                msg = arb.decode(payload)
+            except RemoteProtocolError:
+                continue
+            if isinstance(msg, arb.Reply) and msg.to is arb.Side.ROVER \
+                    and msg.leader is arb.Leader.ROVER:
+                return True
+        return False
 
     def awaiting_replies(self) -> int:
         """Polls of the latest tick without their reply yet (one arbiter answers each; an
@@ -864,11 +880,12 @@ class RoverNode:
         while self._cmd_in:
             payload, att = self._cmd_in.popleft()
             self.core.ingest_cmd_vel(payload, att, now_s)
+        outs = self.core.tick(now_s)
         # a follower's commander has answered every tick (the serve loop then waits for the
         # answer, as for the arbiter's replies: awaiting_cmd_vel); one tick without, or
-        # leading (nobody commands a leader), and it is not waited for until one comes again
+        # leading from this tick on (nobody commands a leader), and it is not waited for
+        # until one comes again
         self._cmd_each_tick = got and not self.core.leader
-        outs = self.core.tick(now_s)
         if self.defer_extras:   # odometry now, the rest in flush() (after the MAVLink burst)
             self._deferred += [o for o in outs if o.topic != "odom"]
             outs = [o for o in outs if o.topic == "odom"]

@@ -434,3 +434,32 @@ def test_odometry_sent_when_prepared_is_left_out_of_its_tick():
         odom_b = [o.payload for o in b.tick(t) if o.topic == "odom"]
         assert sent is not None and [sent.payload] == odom_b, k
     assert a.prepare(t + 0.001, sent=True) is None   # not due
+
+
+def test_a_pending_lead_grant_ends_the_cmd_vel_wait():
+    """The serve loop waits for the follower's cmd_vel each tick (awaiting_cmd_vel), except
+    when a reply not yet taken in grants the rover the lead: the companion has stopped
+    commanding it, and the wait would run its 20 ms out at every handover. A follow reply,
+    a hold, garbage: still waiting."""
+    import zenoh
+
+    from protocols import arbiter as arb
+    from sitl.rover_node import RoverNode
+
+    host = WorldHost(WorldParams(), np.array([0.0, 0.0, 6.2]), np.zeros(3))
+    node = RoverNode(host, zenoh.Config(), RoverNodeParams())   # not opened: no session
+    node._cmd_each_tick = True
+
+    def reply(leader):
+        return arb.encode(arb.Reply(to=arb.Side.ROVER, seq=3, epoch=2, leader=leader,
+                                    lease_s=0.5, authority_time_s=75.1))
+
+    assert node.awaiting_cmd_vel() == 1
+    for payload in (b"\x00garbage", reply(arb.Leader.QUAD), reply(arb.Leader.NOBODY)):
+        node._replies.append(payload)
+        assert node.awaiting_cmd_vel() == 1
+    node._replies.append(reply(arb.Leader.ROVER))
+    assert node.awaiting_cmd_vel() == 0
+    node._replies.clear()
+    node._cmd_each_tick = False
+    assert node.awaiting_cmd_vel() == 0
