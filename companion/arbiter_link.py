@@ -14,7 +14,8 @@ docs/arbiter.md ("On the wire") is the description; the protocol is
   the offsets, to agree).
 - :class:`ArbiterLink` is the thin Zenoh adapter: one queryable on ``<ns>/arbiter`` (on the
   shared :class:`~companion.rover_link.RoverLink` session) into a ``RingChannel`` drained
-  with ``try_recv()`` once per tick, so no callback of ours runs on Zenoh's threads (a full
+  with ``try_recv()`` once per tick (in lockstep also between ticks:
+  :meth:`ArbiterRoles.answer_queries`), so no callback of ours runs on Zenoh's threads (a full
   ring drops the oldest query, which the querier sees as a poll without a reply; a FIFO
   would block Zenoh's thread).  Each query gets exactly one reply (none when its payload is
   not a request) and is finalized at once.  With ``operator_key`` it declares a second
