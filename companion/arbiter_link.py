@@ -258,6 +258,14 @@ class ArbiterRoles:
                  clock: Callable[[], float | None]) -> None:
         self.host, self.link, self.clock = host, link, clock
 
+    defer_queries = False
+    """Lockstep (the runtime sets it): :meth:`role` answers no query; the runtime answers them
+    between ticks (:meth:`answer_queries`: after each tick and while it waits for the next
+    burst). The SITL sends a tick's polls after the burst before it and holds its own burst
+    until they are answered, so a poll always takes effect at the tick it was sent for;
+    answered within a tick, one that came while the tick began took effect a tick early or
+    not, by a wall-clock race (``sitl.rover_node.RoverNode.arbiter_ahead``)."""
+
     def take_queries(self) -> bool:
         """Take in the queries received so far, unanswered; True if any waits (the lockstep
         runtime's spin asks this: it answers them at once, see :meth:`answer_queries`)."""
@@ -272,7 +280,7 @@ class ArbiterRoles:
 
     def role(self, mission_t_s: float, rover: RoverOdometry | None) -> int | None:
         now = self.clock()
-        if self.link is not None:
+        if self.link is not None and not self.defer_queries:
             self.link.poll(now)
         if now is None:
             return None

@@ -623,11 +623,13 @@ class Runtime:
         sel = selectors.DefaultSelector()
         registered: int | None = None
         next_tick = self.clock()
-        # lockstep: the rover's arbiter queries are answered as they come, between ticks too
-        # (ArbiterRoles.answer_queries): the SITL holds the tick's burst until they are answered
+        # lockstep: the rover's arbiter queries are answered between ticks, as they come
+        # (ArbiterRoles.defer_queries): the SITL holds the tick's burst until they are answered
         answer = getattr(self.roles, "answer_queries", None) if self.cfg.lockstep else None
         take: Callable[[], bool] | None = (getattr(self.roles, "take_queries", None)
                                            if answer is not None else None)
+        if answer is not None:
+            self.roles.defer_queries = True  # type: ignore[attr-defined]
         try:
             while True:
                 fd = self.mav.fileno()

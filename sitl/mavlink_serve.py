@@ -474,6 +474,8 @@ class Server:
         next_wall = wall0
         engaged = False
         self._observe()
+        for f in self._preparers:   # the first tick's, as _advance does for every next one
+            f(self.host.t_s)
         try:
             while not self._stop:
                 if duration_s is not None and self.t_s - sim0 >= duration_s - 1e-9:

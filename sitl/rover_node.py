@@ -335,6 +335,22 @@ class RoverCore:
             self.participant.receive_bytes(payload, now_s)
             self.last_reply_s = now_s
 
+    def arbiter_step(self, now_s: float) -> None:
+        """The participant's part of the tick at ``now_s`` [s] (obstacle → wants-lead, lease
+        deadline, role), run ahead of :meth:`tick`, which then uses its result: lockstep's
+        ``RoverNode.arbiter_ahead``. The same calls at the same time as within the tick, so
+        the same decisions (a cmd_vel taken in between is fenced on ``role(now_s)``, which
+        the deadline does not change)."""
+        if self.participant is not None:
+            self._role_ahead = (now_s, *self._arbiter_role(now_s))
+
+    _role_ahead: tuple[float, bool, bool] | None = None
+
+    @property
+    def leads_ahead(self) -> bool:
+        """:meth:`arbiter_step` ran for the coming tick and the rover leads in it."""
+        return self._role_ahead is not None and self._role_ahead[1]
+
     def arbiter_outgoing(self, now_s: float) -> list[bytes]:
         """Request/release payloads to send as queries now (``now_s``: before sending)."""
         if self.participant is None:
@@ -475,7 +491,10 @@ class RoverCore:
         odom, xy, yaw, speed = self._sensed()
         override = self._leader_override
         hold = False
-        if self.participant is not None:
+        ahead, self._role_ahead = self._role_ahead, None
+        if self.participant is not None and ahead is not None and ahead[0] == now_s:
+            leader, hold = ahead[1], ahead[2]   # arbiter_step ran for this tick
+        elif self.participant is not None:
             leader, hold = self._arbiter_role(now_s)
         else:
             leader = self._scenario_leads(now_s, xy) if override is None else override
@@ -742,23 +761,45 @@ class RoverNode:
 
     def _on_reply(self, reply: Any) -> None:
         # Zenoh's thread: only enqueue (deque.append is atomic); the tick feeds the participant
-        self.replies_in += 1   # (an int's += under the GIL; read by awaiting_replies)
         ok = reply.ok
         if ok is None:
             self.query_errors += 1
-            return
-        self._replies.append(ok.payload.to_bytes())
+        else:
+            self._replies.append(ok.payload.to_bytes())
+        # counted last (an int's += under the GIL; read by awaiting_replies): a reply counted
+        # in is in the deque
+        self.replies_in += 1
 
     replies_in = 0
     """Replies (or errors) received from the arbiter, counted on Zenoh's thread."""
 
     def prepare(self, now_s: float) -> None:
         """:meth:`RoverCore.prepare` (the serve loop's ``preparers``); with
-        :attr:`early_odometry`, the sample is published now."""
+        :attr:`early_odometry`, the sample is published now; with :attr:`arbiter_ahead`, the
+        arbiter participant's part of the tick runs now and its polls go out."""
         sample = self.core.prepare(now_s, sent=self.early_odometry)
         if sample is not None and self.early_odometry:
             self._publish([sample], record=False)
             self._unrecorded.append(sample)   # recorded in flush(), in stamp order
+        if self.arbiter_ahead and self.core.participant is not None:
+            self._take_replies(now_s)
+            self.core.arbiter_step(now_s)
+            self._queries(now_s)
+
+    arbiter_ahead = False
+    """Run the arbiter participant's part of each tick (replies taken in, role, polls sent)
+    in :meth:`prepare`, when the world has been integrated to the tick's time, instead of in
+    the tick. Lockstep only (the serve loop sets it with ``--lockstep``): the polls then go
+    out while the client still computes the tick before, and their answers -- which the
+    serve loop awaits before the tick's burst -- are usually in by then, where a poll sent
+    in the tick cost a Zenoh round trip on the loop's critical path (on ~1 tick in 5). The
+    same calls at the same simulated time, so the same decisions; the client answers a poll
+    only between ticks (``companion.arbiter_link.ArbiterRoles.defer_queries``), so it takes
+    effect at the tick it was sent for."""
+
+    def _take_replies(self, now_s: float) -> None:
+        while self._replies:
+            self.core.arbiter_receive(self._replies.popleft(), now_s)
 
     early_odometry = False
     """Publish each odometry sample as soon as it is built -- after the world is integrated to
@@ -793,7 +834,11 @@ class RoverNode:
     def _lead_granted(self) -> bool:
         """A reply not taken in yet grants the rover the lead: the companion has stopped
         commanding it (the tick's cmd_vel will not come; one taken now would be refused as
-        the leader's anyway), so the serve loop does not wait for it in vain."""
+        the leader's anyway), so the serve loop does not wait for it in vain. With
+        :attr:`arbiter_ahead` the reply has been taken in already: the participant's role for
+        the tick says it."""
+        if self.arbiter_ahead:   # replies still queued now are for the tick after
+            return self.core.leads_ahead
         for payload in self._replies:
             try:
                 msg = arb.decode(payload)
@@ -873,8 +918,8 @@ class RoverNode:
 
     def tick(self, now_s: float) -> None:
         """One control tick at simulated time ``now_s`` (class docstring)."""
-        while self._replies:
-            self.core.arbiter_receive(self._replies.popleft(), now_s)
+        if not self.arbiter_ahead:
+            self._take_replies(now_s)
         self._take_cmd_vel()
         got = bool(self._cmd_in)
         while self._cmd_in:
@@ -893,11 +938,12 @@ class RoverNode:
             self._unrecorded += outs   # recorded in flush(), off the critical path
         else:
             self._publish(outs)
-        # the arbiter's polls before the MAVLink burst, as the odometry: in lockstep the serve
-        # loop holds the burst until their replies are in (awaiting_replies), so the companion
-        # has answered them before its tick, and a handover lasts the same simulated time
-        # whatever the wall-clock speed
-        self._queries(now_s)
+        # the arbiter's polls before the MAVLink burst (in lockstep a tick ahead, in
+        # prepare: arbiter_ahead): the serve loop holds the burst until their replies are in
+        # (awaiting_replies), so the companion has answered them before its tick, and a
+        # handover lasts the same simulated time whatever the wall-clock speed
+        if not self.arbiter_ahead:
+            self._queries(now_s)
 
     defer_extras = False
     """Publish only the odometry in :meth:`tick`, the other samples in :meth:`flush` (the

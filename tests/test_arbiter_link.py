@@ -43,7 +43,11 @@ class Pair:
     """Companion (arbiter + quad participant) and rover core on one simulated clock; queries
     and replies, and cmd_vel, each take one tick."""
 
-    def __init__(self, tmp_path, text: str = SCHEDULE) -> None:
+    def __init__(self, tmp_path, text: str = SCHEDULE, *, ahead: bool = False) -> None:
+        self.ahead = ahead
+        """The rover's arbiter part of each tick runs before its cmd_vel intake and its tick
+        (RoverCore.arbiter_step: lockstep's RoverNode.arbiter_ahead), polls sent then."""
+        self.wheels: list[tuple[float, float]] = []
         path = tmp_path / "scen.toml"
         path.write_text(text)
         sc = scn.load(str(path))
@@ -79,6 +83,9 @@ class Pair:
         for r in self._replies:
             self.rover.arbiter_receive(r, t)
         self._replies = []
+        if self.ahead:
+            self.rover.arbiter_step(t)
+            self._queries += self.rover.arbiter_outgoing(t)
         for tag in self._cmds:
             p = self.rover.participant
             assert p is not None
@@ -87,7 +94,9 @@ class Pair:
                 self.accepted_not_following += 1
         self._cmds = cmds
         self.rover.tick(t)
-        self._queries += self.rover.arbiter_outgoing(t)
+        self.wheels.append(tuple(self.host.rover_cmd.tolist()))
+        if not self.ahead:
+            self._queries += self.rover.arbiter_outgoing(t)
         quad_leads = self.ah.role(t) is arb.Role.LEAD
         if quad_leads and self.rover.role is arb.Role.LEAD:
             self.two_leaders += 1
@@ -96,6 +105,21 @@ class Pair:
     def run_until(self, t_end: float) -> None:
         while self.t < t_end - 1e-9:
             self.tick()
+
+
+def test_arbiter_step_ahead_of_the_tick_makes_the_same_decisions(tmp_path):
+    """The rover's participant step run ahead of the cmd_vel intake and the tick (lockstep's
+    RoverNode.arbiter_ahead) gives the same role changes, fencing verdicts and wheel commands,
+    tick for tick, through a scheduled handover and back (0.5 s leases, 0.1 s polls)."""
+    text = SCHEDULE.replace("[3.0]", "[3.0, 6.0]")
+    a, b = Pair(tmp_path, text), Pair(tmp_path, text, ahead=True)
+    for pair in (a, b):
+        pair.run_until(9.0)
+    assert a.rover.role_changes == b.rover.role_changes
+    assert [r for _, r, _ in a.rover.role_changes].count(arb.Role.LEAD) == 1
+    assert a.wheels == b.wheels and a.quad_roles == b.quad_roles
+    assert (a.rover.accepted, a.rover.rejected) == (b.rover.accepted, b.rover.rejected)
+    assert a.two_leaders == b.two_leaders == 0
 
 
 def first(changes, role, after=0.0):

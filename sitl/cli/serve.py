@@ -187,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
                     print(f"skyleash-sitl serve: {e}", file=sys.stderr)
                     return 2
                 node.defer_extras = True
-                node.early_odometry = bool(args.lockstep)
+                node.early_odometry = node.arbiter_ahead = bool(args.lockstep)
                 tickers.append(node.tick)
                 late.append(node.flush)
                 answered_first.append(node.awaiting_replies)
