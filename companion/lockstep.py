@@ -1,4 +1,5 @@
-"""Waiting for a lockstep peer: poll before sleeping.
+"""The loops of the SITL and the companion: waiting for a lockstep peer (poll before sleeping),
+and the heap at the loop's start (:func:`freeze_startup_heap`).
 
 A lockstep exchange waits ~1 ms of wall time for the peer's answer, every tick. Sleeping in
 ``select`` for it costs a wake-up and a cold CPU each time (the core step: 95 µs back to back,
@@ -9,11 +10,22 @@ a bounded time first, yielding the CPU at each poll, then sleep for the rest.
 
 from __future__ import annotations
 
+import gc
 import os
 import selectors
 import time
 from collections.abc import Callable
 from typing import Any
+
+
+def freeze_startup_heap() -> None:
+    """Collect once, then move every object alive now -- the start-up's: numpy, numba, zenoh,
+    pymavlink, rosbags, the scenario -- out of the garbage collector's reach (``gc.freeze``).
+    A full collection otherwise walks them all: 17-140 ms, measured in both processes of the
+    circle over sockets, once in a while in the loop (a 73 ms tick there). Call it once, where
+    the loop starts."""
+    gc.collect()
+    gc.freeze()
 
 
 def select_spinning(sel: selectors.BaseSelector, timeout_s: float, spin_s: float,

@@ -43,7 +43,7 @@ from companion import supervisor as sv
 from companion.core import core as cc
 from companion.core import eso, roles
 from companion.core.telemetry import RoverOdometry
-from companion.lockstep import select_spinning
+from companion.lockstep import freeze_startup_heap, select_spinning
 from companion.mavlink_link import MavlinkLink, control_mode_name, takeoff_steps
 from companion.mavlink_state import (
     LANDED_STATE_IN_AIR,
@@ -620,6 +620,7 @@ class Runtime:
     def run(self) -> int:
         """Until STOPPED (signal, duration, mission end) and the grace period; returns 0."""
         period = 1.0 / self.cfg.rate_hz
+        freeze_startup_heap()
         sel = selectors.DefaultSelector()
         registered: int | None = None
         next_tick = self.clock()

@@ -41,7 +41,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, BinaryIO
 
-from companion.lockstep import select_spinning
+from companion.lockstep import freeze_startup_heap, select_spinning
 from protocols import gate
 from protocols.mavlink import urls
 from protocols.mavlink.codec import Codec, Frame
@@ -467,6 +467,7 @@ class Server:
         old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
         for s in old:
             signal.signal(s, lambda *_: self.stop())
+        freeze_startup_heap()
         wall0 = time.monotonic()
         sim0 = self.t_s
         status = ExitStatus.INTERRUPTED

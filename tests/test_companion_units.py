@@ -666,3 +666,16 @@ def test_select_spinning_ready_ends_the_spin():
     finally:
         a.close()
         b.close()
+
+
+def test_freeze_startup_heap_moves_the_live_objects_out_of_the_collectors_reach():
+    import gc
+
+    from companion.lockstep import freeze_startup_heap
+
+    before = gc.get_freeze_count()
+    try:
+        freeze_startup_heap()
+        assert gc.get_freeze_count() > before
+    finally:
+        gc.unfreeze()
