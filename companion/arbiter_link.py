@@ -272,9 +272,7 @@ class ArbiterRoles:
         return self.link is not None and self.link.take()
 
     def answer_queries(self) -> None:
-        """Answer every query received so far, between ticks (lockstep: the SITL holds a
-        tick's MAVLink burst until the rover's polls sent before it are answered, so they
-        take effect in that tick whatever the wall-clock speed)."""
+        """Answer every query received so far, between ticks (:attr:`defer_queries`)."""
         if self.link is not None:
             self.link.poll(self.clock())
 

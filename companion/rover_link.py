@@ -144,18 +144,13 @@ class RoverLink:
 
     def at_or_before(self, stamp_ns: int) -> OdomSample | None:
         """The newest recent sample stamped at or before ``stamp_ns`` [ns], or None."""
-        for o in reversed(self.recent):
-            if o.stamp_ns <= stamp_ns:
-                return o
-        return None
+        return next((o for o in reversed(self.recent) if o.stamp_ns <= stamp_ns), None)
 
     def at_stamp(self, stamp_ns: int, tolerance_ns: int) -> OdomSample | None:
         """The newest recent sample stamped within ``tolerance_ns`` of ``stamp_ns`` (the
         rover's clock) [ns], or None."""
-        for o in reversed(self.recent):
-            if abs(o.stamp_ns - stamp_ns) <= tolerance_ns:
-                return o
-        return None
+        return next((o for o in reversed(self.recent)
+                     if abs(o.stamp_ns - stamp_ns) <= tolerance_ns), None)
 
     @property
     def session(self) -> zenoh.Session | None:

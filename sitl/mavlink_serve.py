@@ -263,9 +263,9 @@ class Server:
     computes (the node's ``prepare``: that tick's odometry, built ahead); ``awaiting`` report
     what the last tick still waits for over Zenoh (:meth:`_await_replies`), ``answered_first``
     what this tick's tickers asked that the client must have answered before the tick's burst
-    goes out (lockstep, engaged: the rover node's arbiter polls -- the companion answers them
-    as they come while it waits for the burst, so they take effect in the tick they were sent
-    in whatever the wall-clock speed)."""
+    goes out (lockstep, engaged: the rover node's arbiter polls, sent a tick ahead from its
+    ``prepare`` -- the companion answers them between ticks, so each takes effect at the tick
+    it was sent for whatever the wall-clock speed)."""
 
     def __init__(self, host: WorldHost, autopilot: MavlinkAutopilot, endpoints: Sequence[Endpoint],
                  *, tick_dt_s: float = 0.02, lockstep: bool = False, speedup: float = 1.0,
@@ -400,11 +400,11 @@ class Server:
         if self._replies_due:   # the rover node takes them in now: wait as late as that
             self._replies_due = False
             self._await_replies()
-        # the rover node's tick first (it takes in the last tick's cmd_vel and the arbiter's
-        # replies, sets the wheels and sends its arbiter polls), then what the client needs
-        # for the tick -- the control burst ending with ATTITUDE (in lockstep the rover's
-        # odometry of the tick went out a tick ahead: RoverNode.early_odometry) -- and the
-        # rest while it computes
+        # the rover node's tick first (it takes in the last tick's cmd_vel and sets the
+        # wheels; in lockstep its odometry and arbiter polls of the tick went out a tick
+        # ahead, from prepare: RoverNode.early_odometry/arbiter_ahead), then -- once the
+        # polls are answered -- what the client needs for the tick, the control burst ending
+        # with ATTITUDE, and the rest while it computes
         for f in self._tickers:
             f(self.t_s)
         if self._engaged:

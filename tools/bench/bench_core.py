@@ -21,9 +21,7 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -39,6 +37,7 @@ from companion.core import core as cc  # noqa: E402
 from companion.core import fastcore  # noqa: E402
 from companion.core.params import WorldParams  # noqa: E402
 from sitl import loop  # noqa: E402
+from tools.bench import numba_compile_and_load_s  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "core.json"
 N_TICKS = 250   # 5 s of the circle at 50 Hz, all steady (the switch is at 50 s)
@@ -88,23 +87,12 @@ def _spaced_us(fn: Callable[[], None], calls: int = 1000, gap_s: float = 0.0025
     return 1e6 * statistics.median(ts), 1e6 * ts[int(0.99 * len(ts))]
 
 
-def _compile_seconds(cache_dir: str) -> float:
-    code = ("import time; import companion.core.fastcore as f; t0 = time.perf_counter(); "
-            "f.compile_now(); print(time.perf_counter() - t0)")
-    env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         check=True)
-    return float(out.stdout.strip().splitlines()[-1])
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
 
-    with tempfile.TemporaryDirectory() as cache:
-        first_compile_s = _compile_seconds(cache)
-        cache_load_s = _compile_seconds(cache)
+    first_compile_s, cache_load_s = numba_compile_and_load_s("companion.core.fastcore")
     inputs = _inputs()
     fastcore.compile_now()
     d_np = cc.design(cc.CoreParams())

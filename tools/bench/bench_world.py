@@ -19,18 +19,20 @@ import dataclasses
 import json
 import os
 import platform
-import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-import numba
-import numpy as np
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
 
-from companion.core.params import WorldParams
-from sitl import world
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+
+from companion.core.params import WorldParams  # noqa: E402
+from sitl import world  # noqa: E402
+from tools.bench import numba_compile_and_load_s  # noqa: E402
 
 BATCHES = (1, 64, 1323)
 OUT = Path(__file__).resolve().parent / "results" / "world.json"
@@ -70,22 +72,12 @@ def _stepper(x0: np.ndarray, advance) -> Callable[[], None]:
     return call
 
 
-def _compile_seconds(cache_dir: str) -> float:
-    code = ("import sitl.fastworld as f; print(f.compile_now())")
-    env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         check=True)
-    return float(out.stdout.strip().splitlines()[-1])
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
 
-    with tempfile.TemporaryDirectory() as cache:
-        first_compile_s = _compile_seconds(cache)
-        cache_load_s = _compile_seconds(cache)
+    first_compile_s, cache_load_s = numba_compile_and_load_s("sitl.fastworld")
     dt = WorldParams().physics_dt_s
     rows = []
     for batch in BATCHES:
