@@ -251,6 +251,20 @@ def _loopback_rover(tmp_path):
     return node, ArbiterHost(mi.Mission(sc)), connect
 
 
+def _await_queryable(session, key: str, timeout_s: float = 10.0) -> None:
+    """Until ``session`` has a route to a queryable on ``key``: Zenoh propagates a new
+    queryable's declaration to the peer asynchronously, and a get sent before it arrives
+    completes with no reply (the query never reaches the queryable)."""
+    querier = session.declare_querier(key)
+    try:
+        end = time.monotonic() + timeout_s
+        while not querier.matching_status.matching:
+            assert time.monotonic() < end, f"no queryable on {key!r} within {timeout_s} s"
+            time.sleep(0.005)
+    finally:
+        querier.undeclare()
+
+
 @pytest.mark.e2e
 @pytest.mark.timeout(60)
 def test_queries_taken_while_waiting_are_answered_between_ticks(tmp_path):
@@ -263,6 +277,7 @@ def test_queries_taken_while_waiting_are_answered_between_ticks(tmp_path):
     clock = [0.0]
     with node, zenoh.open(connect) as s:
         link = ArbiterLink(ah, zenoh_keys.arbiter_key("")).open(s)
+        _await_queryable(node.session, zenoh_keys.arbiter_key(""))   # or the first poll is lost
         rs = ArbiterRoles(ah, link, lambda: clock[0])
         answered = 0
         try:
