@@ -51,7 +51,14 @@ def test_run_circle_over_sockets_matches_in_process(tmp_path, autopilot, in_proc
     assert m["role_switches"] == 1 and max(m["handover_jump_m"]) < 0.05
     # the companion computed its steady ticks on the compiled core (the in-process twin on the
     # numpy reference): the RMS above agrees across the two
-    assert "event=core_kernel kernel=numba" in (out / "companion.log").read_text()
+    companion_log = (out / "companion.log").read_text()
+    assert "event=core_kernel kernel=numba" in companion_log
+    # the SITL loaded its world kernel before it served (on the first tick's integration it
+    # stalled the clock ~0.5 s after the t = 0 burst: a companion up by then held on
+    # "quad telemetry lost" and flew another start-up), and the links never failed
+    serve_log = (out / "serve.log").read_text()
+    assert -1 < serve_log.find("event=world_kernel") < serve_log.find("serving ")
+    assert "cause=QUAD_LINK_LOST" not in companion_log
     for name in ("quad.tlog", "companion.tlog"):
         assert (out / name).stat().st_size > 100_000
     assert "sockets" in (out / "report.md").read_text()

@@ -188,7 +188,12 @@ def run(args: argparse.Namespace) -> int:
                     return 2
                 node.defer_extras = True
                 node.early_odometry = node.arbiter_ahead = bool(args.lockstep)
-                tickers.append(node.tick)
+                node.drive_after_burst = bool(args.lockstep)
+                if node.drive_after_burst:   # the samples before the burst, the rest after it
+                    tickers.append(node.take_inputs)
+                    late.append(node.tick)
+                else:
+                    tickers.append(node.tick)
                 late.append(node.flush)
                 answered_first.append(node.awaiting_replies)
                 awaiting.append(node.awaiting_cmd_vel)
@@ -232,8 +237,14 @@ def _serve(args: argparse.Namespace, host: Any, ap: Any, endpoints: Any, record:
            tickers: list[Any], late_tickers: list[Any], awaiting: list[Any],
            answered_first: list[Any],
            preparers: list[Any]) -> int:
+    from sitl import fastworld
     from sitl.mavlink_serve import Server
 
+    # the world's kernel loaded (or compiled) now: on the first tick's integration, after the
+    # t = 0 burst has gone out, it stalled the clock 0.3-0.5 s (seconds on a cold numba
+    # cache) -- long enough for a client that came up meanwhile to declare the telemetry lost
+    load_s = fastworld.compile_now()
+    logging.getLogger("sitl.mavlink").info("event=world_kernel load_s=%.2f", load_s)
     server = Server(host, ap, endpoints, tick_dt_s=args.tick, lockstep=args.lockstep,
                     speedup=args.speedup, lockstep_timeout_s=args.lockstep_timeout,
                     lockstep_spin_s=args.lockstep_spin / 1000.0,
