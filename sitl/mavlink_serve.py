@@ -258,7 +258,8 @@ class ServeStats:
 class Server:
     """The loop (module docstring). ``tickers`` are called with the simulated time once per
     tick before the physics advances, before the tick's MAVLink burst (e.g. the Zenoh rover
-    node's ``tick``: its odometry), ``late_tickers`` right after it (the node's ``flush``),
+    node's ``tick``, or in lockstep its ``take_inputs``), ``late_tickers`` right after it
+    (the node's ``flush``; in lockstep its ``tick`` first: ``RoverNode.drive_after_burst``),
     ``preparers`` with the next tick's time right after the physics advanced, while the client
     computes (the node's ``prepare``: that tick's odometry, built ahead); ``awaiting`` report
     what the last tick still waits for over Zenoh (:meth:`_await_replies`), ``answered_first``
@@ -400,11 +401,12 @@ class Server:
         if self._replies_due:   # the rover node takes them in now: wait as late as that
             self._replies_due = False
             self._await_replies()
-        # the rover node's tick first (it takes in the last tick's cmd_vel and sets the
-        # wheels; in lockstep its odometry and arbiter polls of the tick went out a tick
-        # ahead, from prepare: RoverNode.early_odometry/arbiter_ahead), then -- once the
-        # polls are answered -- what the client needs for the tick, the control burst ending
-        # with ATTITUDE, and the rest while it computes
+        # the rover node's tick first: it takes in the last tick's cmd_vel and sets the
+        # wheels (in lockstep only the taking in, RoverNode.take_inputs; the rest of its tick
+        # is a late ticker, after the burst; its odometry and arbiter polls of the tick went
+        # out a tick ahead, from prepare: RoverNode.early_odometry/arbiter_ahead); then --
+        # once the polls are answered -- what the client needs for the tick, the control
+        # burst ending with ATTITUDE, and the rest while it computes
         for f in self._tickers:
             f(self.t_s)
         if self._engaged:

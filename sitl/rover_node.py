@@ -916,11 +916,29 @@ class RoverNode:
             self._unrecorded = []
             self._recorder.close()
 
+    def take_inputs(self, now_s: float) -> None:
+        """Take in the tick's cmd_vel samples, received so far, for the :meth:`tick` at
+        ``now_s`` [s], which then takes no more: the lockstep serve loop calls this before
+        the tick's MAVLink burst and the tick after it (:attr:`drive_after_burst`), so the
+        tick's wheel command -- needed only when the world is next integrated -- is worked
+        out while the client computes, and takes the same samples it did before the burst
+        (after it, the client's answer to this very tick may be in already)."""
+        self._take_cmd_vel()
+        self._inputs_at = now_s
+
+    _inputs_at: float | None = None
+
+    drive_after_burst = False
+    """Lockstep (the serve loop sets it with ``--lockstep``): :meth:`take_inputs` is the serve
+    loop's ticker, before the burst, and :meth:`tick` its first late ticker, after it."""
+
     def tick(self, now_s: float) -> None:
         """One control tick at simulated time ``now_s`` (class docstring)."""
         if not self.arbiter_ahead:
             self._take_replies(now_s)
-        self._take_cmd_vel()
+        if self._inputs_at != now_s:   # else take_inputs took them for this tick
+            self._take_cmd_vel()
+        self._inputs_at = None
         got = bool(self._cmd_in)
         while self._cmd_in:
             payload, att = self._cmd_in.popleft()

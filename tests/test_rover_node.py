@@ -463,3 +463,42 @@ def test_a_pending_lead_grant_ends_the_cmd_vel_wait():
     node._replies.clear()
     node._cmd_each_tick = False
     assert node.awaiting_cmd_vel() == 0
+
+
+def test_inputs_taken_before_the_burst_are_the_ticks_only():
+    """Lockstep (``RoverNode.drive_after_burst``): ``take_inputs`` takes the tick's cmd_vel
+    before the MAVLink burst and the tick, run after it, takes no more -- a command that
+    came meanwhile (the client's answer to this very tick) waits for the next tick, as it
+    would have with the whole tick before the burst. Without ``take_inputs`` a tick takes
+    everything in."""
+    import collections
+    import types
+
+    import zenoh
+
+    from sitl.rover_node import RoverNode
+
+    class Ring:
+        def __init__(self):
+            self.q = collections.deque()
+
+        def put(self, payload):
+            self.q.append(types.SimpleNamespace(
+                payload=types.SimpleNamespace(to_bytes=lambda: payload), attachment=None))
+
+        def try_recv(self):
+            return self.q.popleft() if self.q else None
+
+    host = WorldHost(WorldParams(), np.array([0.0, 0.0, 6.2]), np.zeros(3))
+    node = RoverNode(host, zenoh.Config(), RoverNodeParams())   # not opened: no session
+    node._sub = ring = Ring()
+    ring.put(twist(0.4))
+    node.take_inputs(0.0)
+    ring.put(twist(0.9))                  # the answer to tick 0, in before the tick runs
+    node.tick(0.0)
+    assert host.rover_cmd[0] == pytest.approx(0.4)
+    assert node.accepted == 1 and len(ring.q) == 1
+    node.tick(DT)                         # no take_inputs for this tick: it drains the ring
+    assert host.rover_cmd[0] == pytest.approx(0.9)
+    assert node.accepted == 2 and not ring.q
+    node._sub = None
