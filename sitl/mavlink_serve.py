@@ -248,6 +248,12 @@ class ServeStats:
     """Wall time of the ticks run engaged in lockstep (the loop's own speed, without the
     real-time phases before the client answers)."""
     lockstep_sim_s: float = 0.0
+    lockstep_tick_max_s: float = 0.0
+    """The longest wall time of one tick engaged in lockstep [s]: the SITL's step, the
+    client's answer and every wait between (the issue's stall bound is one real control
+    period, 20 ms at 50 Hz)."""
+    lockstep_ticks_over_period: int = 0
+    """Engaged ticks that took longer than one real control period (``tick_dt_s``)."""
     zenoh_waits: int = 0
     """Lockstep ticks that waited for something over Zenoh (a reply, a cmd_vel)."""
     zenoh_wait_timeouts: int = 0
@@ -525,8 +531,13 @@ class Server:
                         next_wall = time.monotonic()
                 self._commit()
                 if was_engaged and engaged:
-                    self.stats.lockstep_wall_s += time.monotonic() - it0
+                    tick_wall = time.monotonic() - it0
+                    self.stats.lockstep_wall_s += tick_wall
                     self.stats.lockstep_sim_s += self.tick_dt_s
+                    if tick_wall > self.stats.lockstep_tick_max_s:
+                        self.stats.lockstep_tick_max_s = tick_wall
+                    if tick_wall > self.tick_dt_s:
+                        self.stats.lockstep_ticks_over_period += 1
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
@@ -544,7 +555,9 @@ class Server:
                 else float("nan"))
         return (f"{st.sim_s:.2f} s simulated in {st.wall_s:.2f} s wall (real-time factor "
                 f"{rtf:.2f}); in lockstep {st.lockstep_sim_s:.2f} s simulated in "
-                f"{st.lockstep_wall_s:.2f} s wall (real-time factor {lrtf:.2f}); {st.ticks} "
+                f"{st.lockstep_wall_s:.2f} s wall (real-time factor {lrtf:.2f}; longest tick "
+                f"{st.lockstep_tick_max_s * 1e3:.1f} ms, {st.lockstep_ticks_over_period} over "
+                f"{self.tick_dt_s * 1e3:.0f} ms); {st.ticks} "
                 f"ticks, {st.overruns} overruns, Zenoh waits {st.zenoh_waits} "
                 f"({st.zenoh_wait_timeouts} ran out), rx {st.rx}, tx {st.tx}, "
                 f"bad frames {bad}, lockstep timeouts {st.lockstep_timeouts}, refusals "

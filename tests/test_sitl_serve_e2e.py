@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import queue
+import re
 import socket
 import subprocess
 import sys
@@ -230,6 +231,11 @@ def test_lockstep_companion_joins_flies_and_is_waited_for(tmp_path):
             lp = c.latest["LOCAL_POSITION_NED"]
             assert dist((lp.x, lp.y, lp.z), target) < 0.3
             assert sim / wall > 1.0, f"lockstep slower than real time: {sim / wall:.2f}"
+            # one answer 60 ms late: the longest engaged tick, counted over one period
+            c.wait_for(lambda m: m.get_type() == "ATTITUDE", 5, "a tick to answer late")
+            time.sleep(0.06)
+            answer(c.latest["ATTITUDE"])
+            run_for(0.5)
             silent_from = c.latest["ATTITUDE"].time_boot_ms
             c.poll(2.0)                                       # stop answering
             assert proc.poll() is None
@@ -238,6 +244,10 @@ def test_lockstep_companion_joins_flies_and_is_waited_for(tmp_path):
             assert c.latest["ATTITUDE"].time_boot_ms > silent_from + 500   # carried on
         finally:
             c.close()
+    m = re.search(r"longest tick ([\d.]+) ms, (\d+) over 20 ms", log.read_text())
+    assert m, "the exit line reports the longest lockstep tick"
+    # the late answer's tick; not the 0.5 s wait that ended lockstep (not an engaged tick)
+    assert 60.0 <= float(m.group(1)) < 400.0 and int(m.group(2)) >= 1
 
 
 @pytest.mark.timeout(30)

@@ -8,9 +8,10 @@ Measures the real-time factor (simulated seconds per wall second) of the in-proc
 MAVLink and Zenoh, lockstep) twice: the lockstep loop itself (the ticks the SITL ran engaged in
 lockstep, from its summary line: the issue's goal) and the whole run (simulated time from boot
 to the mission's end over the whole wall time, process start-up, connection and the real-time
-phase before the companion answers included), their ratios to in-process, and the
-companion's per-tick compute (telemetry → core inputs → core step; median, p99, max, late
-ticks) from the companion's own summary line.
+phase before the companion answers included), their ratios to in-process, the lockstep
+loop's longest tick and how many ticks took longer than one 20 ms control period (the SITL's
+summary line: the issue's stall bound), and the companion's per-tick compute (telemetry →
+core inputs → core step; median, p99, max, late ticks) from the companion's own summary line.
 Writes the numbers to ``--out`` (JSON) and prints them.
 """
 
@@ -37,6 +38,7 @@ SUMMARY = re.compile(r"(\d+) ticks, (\d+) core ticks; compute median (\d+) us, p
                      r"max (\d+) us; with output median (\d+) us, p99 (\d+) us, max (\d+) us; "
                      r"(\d+) late")
 LOCKSTEP = re.compile(r"in lockstep ([\d.]+) s simulated in ([\d.]+) s wall")
+LONGEST = re.compile(r"longest tick ([\d.]+) ms, (\d+) over (\d+) ms")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     ls = LOCKSTEP.findall(slog)
     lock_sim, lock_wall = (float(ls[-1][0]), float(ls[-1][1])) if ls else (0.0, 0.0)
     lock_rtf = lock_sim / lock_wall if lock_wall > 0 else float("nan")
+    lg = LONGEST.findall(slog)
+    longest_ms, over = (float(lg[-1][0]), int(lg[-1][1])) if lg else (float("nan"), -1)
     sim_s = DEFAULT_MISSION_START_S + sc.duration_s
     sockets_rtf = sim_s / doc["wall_time_s"]
     m = SUMMARY.search(log)
@@ -79,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"sockets ({args.autopilot}), the lockstep loop: {lock_sim:.0f} s simulated in "
           f"{lock_wall:.1f} s wall = {lock_rtf:.1f}× real time ({lock_rtf / inproc_rtf:.2f} of "
           f"the in-process rate)", flush=True)
+    print(f"sockets ({args.autopilot}), the lockstep loop's longest tick: {longest_ms:.1f} ms "
+          f"({over} ticks over one 20 ms control period)", flush=True)
     print(f"sockets ({args.autopilot}), whole run incl. start-up: {sim_s:.0f} s simulated in "
           f"{doc['wall_time_s']:.1f} s wall = {sockets_rtf:.1f}× real time "
           f"({sockets_rtf / inproc_rtf:.2f} of the in-process rate)", flush=True)
@@ -95,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
               "lockstep_simulated_s": lock_sim, "lockstep_wall_s": lock_wall,
               "lockstep_real_time_factor": lock_rtf,
               "lockstep_over_in_process": lock_rtf / inproc_rtf,
+              "lockstep_longest_tick_ms": longest_ms,
+              "lockstep_ticks_over_period": over,
               "sockets_over_in_process": sockets_rtf / inproc_rtf,
               "companion_tick": compute,
               "sockets_rms_m": doc["variants"][variant]["rms_m"]}
