@@ -200,7 +200,17 @@ def test_killing_the_companion_holds_the_rover_within_its_lease(tmp_path):
         try:
             with process(comp, clog) as cp:
                 wait_log(slog, r"event=role side=rover role=lead", 90, cp)
-                wait_log(clog, r"event=status state=ACTIVE .*mission_t=1[1-9]\.", 60, cp)
+                # a second into the rover's lead, by the tap's simulated stamps (the
+                # companion's 1 Hz status line skipped that window once the loop ran ~15x
+                # real time: mission 9.4 s, then the mission's end)
+                after_s, end = MISSION_START + SWITCH + 1.0, time.monotonic() + 60
+                while True:
+                    with tap._lock:
+                        if tap.out and tap.out[-1][1] >= after_s:
+                            break
+                    assert cp.poll() is None and time.monotonic() < end, \
+                        f"the rover's cmd_vel_out never reached t_sim={after_s} s"
+                    time.sleep(0.002)
                 with tap._lock:
                     moving = [s for s in tap.out[-50:] if abs(s[2]) > 0.05]
                 assert moving, "the rover is not driving before the kill"
