@@ -245,8 +245,10 @@ class ServeStats:
     wall_s: float = 0.0
     sim_s: float = 0.0
     lockstep_wall_s: float = 0.0
-    """Wall time of the ticks run engaged in lockstep (the loop's own speed, without the
-    real-time phases before the client answers)."""
+    """Wall time of the ticks run engaged in lockstep and answered (the loop's own speed,
+    without the real-time phases before the client answers, nor a last tick cut short by a
+    stop while it waited: at the mission's end the companion exits, and that tick's wait ran
+    until the SITL was stopped, ~1 s)."""
     lockstep_sim_s: float = 0.0
     lockstep_tick_max_s: float = 0.0
     """The longest wall time of one tick engaged in lockstep [s]: the SITL's step, the
@@ -530,7 +532,7 @@ class Server:
                         self.stats.overruns += 1
                         next_wall = time.monotonic()
                 self._commit()
-                if was_engaged and engaged:
+                if was_engaged and engaged and self._answered:   # not the one stopped in
                     tick_wall = time.monotonic() - it0
                     self.stats.lockstep_wall_s += tick_wall
                     self.stats.lockstep_sim_s += self.tick_dt_s
