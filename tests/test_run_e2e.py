@@ -3,7 +3,9 @@ Zenoh (lockstep), against the in-process loop on the same scenario and seed."""
 
 from __future__ import annotations
 
+import functools
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -17,37 +19,47 @@ from sitl.__main__ import main
 from sitl.run import DEFAULT_MISSION_START_S
 
 pytestmark = pytest.mark.e2e
-PRE_ROLL_S = DEFAULT_MISSION_START_S - 6.2
-"""The in-process twin holds the mission start as long as the socket run does between taking
-control (≈ 6.2 s of simulated time after boot) and mission time 0."""
+ACTIVE = re.compile(r"to=ACTIVE cause=\w+ reason='[^']*' t_wall=[\d.]+ t_vehicle=([\d.]+)")
 
 
-@pytest.fixture(scope="module")
-def in_process():
+@functools.cache
+def in_process(pre_roll_s: float) -> dict:
+    """The in-process twin, holding the mission start as long as the socket run did between
+    taking control and mission time 0 (``pre_roll_s``: PX4 takes control ≈ 6.2 s of
+    simulated time after boot, the ArduPilot personality ≈ 3.5 s, each a second later when
+    the companion comes up a HEARTBEAT later). The in-process RMS depends on it: 0.12489 m
+    at 18.80 s, 0.12444 m at 21.52 s."""
     sc = scenario.load("circle")
     wp, cp = experiments.configure(sc, {}, "with_velocity_estimation")
-    r = loop.run(sc, wp, cp, pre_roll_s=PRE_ROLL_S)
+    r = loop.run(sc, wp, cp, pre_roll_s=pre_roll_s)
     return experiments.variant_metrics(r, sc)
 
 
 @pytest.mark.timeout(400)
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-def test_run_circle_over_sockets_matches_in_process(tmp_path, autopilot, in_process, capsys):
+def test_run_circle_over_sockets_matches_in_process(tmp_path, autopilot, capsys):
     out = tmp_path / "circle"
     assert main(["run", "circle", "--out", str(out), "--autopilot", autopilot,
                  "--no-figures"]) == 0
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["transport"] == "sockets" and doc["autopilot"] == autopilot
     m = doc["variants"]["with_velocity_estimation"]
-    rel = abs(m["rms_m"] - in_process["rms_m"]) / in_process["rms_m"]
+    active = ACTIVE.search((out / "companion.log").read_text())
+    assert active, "the companion never took control"
+    pre_roll = round(DEFAULT_MISSION_START_S - float(active.group(1)), 2)
+    twin = in_process(pre_roll)
+    rel = abs(m["rms_m"] - twin["rms_m"]) / twin["rms_m"]
     print(f"\n{autopilot}: RMS over sockets {m['rms_m']:.4f} m, in-process "
-          f"{in_process['rms_m']:.4f} m ({100 * rel:.1f} %); sync R {m['sync_index']:.4f} vs "
-          f"{in_process['sync_index']:.4f}; handover jump {m['handover_jump_m']} m; "
-          f"wall {doc['wall_time_s']:.0f} s; companion compute {doc.get('companion_compute_us')}")
-    # measured 1.1 % (PX4), 1.0 % (ArduPilot): what is left is the arbiter's handover (the rover
-    # leads 0.14 s after the scheduled switch, its poll phase) against the in-process instant one
+          f"{twin['rms_m']:.4f} m ({100 * rel:.1f} %; pre-roll {pre_roll} s); sync R "
+          f"{m['sync_index']:.4f} vs {twin['sync_index']:.4f}; handover jump "
+          f"{m['handover_jump_m']} m; wall {doc['wall_time_s']:.0f} s; companion compute "
+          f"{doc.get('companion_compute_us')}")
+    # measured 0.8 % (PX4), 1.4 % (ArduPilot; 1.8 % against PX4's pre-roll): what is left is
+    # the arbiter's handover (the rover leads 0.14 s after the scheduled switch, its poll
+    # phase set in the start-up; 1.4 % for PX4 when it leads 0.02 s after) against the
+    # in-process instant one, and the personalities' setpoint handling
     assert rel < 0.02
-    assert abs(m["sync_index"] - in_process["sync_index"]) < 0.01
+    assert abs(m["sync_index"] - twin["sync_index"]) < 0.01
     assert m["role_switches"] == 1 and max(m["handover_jump_m"]) < 0.05
     # the companion computed its steady ticks on the compiled core (the in-process twin on the
     # numpy reference): the RMS above agrees across the two
