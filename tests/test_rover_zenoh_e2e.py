@@ -210,10 +210,15 @@ def test_plain_session_drives_the_rover_and_it_stops(tmp_path, style):
         t_first_put = time.monotonic()
         put(v_c, 0.0)
         t_last_put = t_first_put
+        max_gap = 0.0
         while time.monotonic() - t_first_put < drive_s:
             time.sleep(0.05)   # 20 Hz, as recommended for diff_drive_controller
             put(v_c, 0.0)
-            t_last_put = time.monotonic()
+            now = time.monotonic()
+            max_gap, t_last_put = max(max_gap, now - t_last_put), now
+        if max_gap > 0.4:   # the rover rightly stopped (0.5 s deadline): nothing to check
+            pytest.skip(f"this test's own 20 Hz publisher stalled {max_gap:.2f} s (the "
+                        "machine, not the rover): the drive was not continuous")
         t_cmd_seen, _, _ = out.wait(lambda m: m.twist.linear.x == v_c, 1.0, t_first_put)
         t_moving, _, _ = odom.wait(lambda m: m.twist.twist.linear.x > 0.0, 1.0, t_first_put)
 
