@@ -177,11 +177,15 @@ class SupervisorConfig:
     takeoff_timeout_s: float = 40.0
     quad_telemetry_timeout_s: float = 0.5
     """ATTITUDE / LOCAL_POSITION_NED older than this: quad link lost [s]."""
-    heartbeat_timeout_s: float = 5.0
-    """The autopilot's HEARTBEAT (1 Hz) older than this: quad link lost [s]. 5 s as
-    ArduPilot's FS_GCS_TIMEOUT: at 1.5 s one lost heartbeat was a hold (under 20 % loss, a
-    hold every few seconds); 5 s needs 5 in a row (0.2⁵ = 3·10⁻⁴ per heartbeat). A dead
-    autopilot is still caught in 0.5 s by the 50 Hz telemetry's age."""
+    heartbeat_timeout_s: float = 5.5
+    """The autopilot's HEARTBEAT (1 Hz) older than this: quad link lost [s]. Five missed in a
+    row, as ArduPilot's FS_GCS_TIMEOUT (5 s): at 1.5 s one lost heartbeat was a hold (under
+    20 % loss, a hold every few seconds). Five periods *and a half*: at exactly 5 s, four
+    missed in a row and the fifth later on the wire than the last one received (1–200 ms
+    jitter: half the time) tripped it -- 0.2⁴/2 ≈ 8·10⁻⁴ per heartbeat, a hold in about 4 %
+    of the 55 s lossy circles (CI, 2026-12-15: "5.01 s > 5.0 s"); with the half period a
+    fifth must be lost too (0.2⁵ = 3·10⁻⁴), for jitter up to 0.5 s. A dead autopilot is
+    still caught in 0.5 s by the 50 Hz telemetry's age."""
     rover_timeout_s: float = 1.0
     """Rover odometry older than this (or its liveliness token gone): rover link lost [s]."""
     stream_before_mode_s: float = 1.2
