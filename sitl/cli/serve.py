@@ -187,8 +187,8 @@ def run(args: argparse.Namespace) -> int:
                     print(f"skyleash-sitl serve: {e}", file=sys.stderr)
                     return 2
                 node.defer_extras = True
-                node.early_odometry = node.arbiter_ahead = bool(args.lockstep)
-                node.drive_after_burst = bool(args.lockstep)
+                node.early_odometry = node.arbiter_ahead = node.drive_after_burst = \
+                    bool(args.lockstep)
                 if node.drive_after_burst:   # the samples before the burst, the rest after it
                     tickers.append(node.take_inputs)
                     late.append(node.tick)

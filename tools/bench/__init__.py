@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
 import tempfile
+from pathlib import Path
+from typing import Any
 
 
 def numba_compile_and_load_s(module: str) -> tuple[float, float]:
@@ -19,3 +22,10 @@ def numba_compile_and_load_s(module: str) -> tuple[float, float]:
                                text=True, check=True) for _ in range(2)]
     first, cached = (float(r.stdout.strip().splitlines()[-1]) for r in runs)
     return first, cached
+
+
+def write_result(path: Path, doc: Any) -> None:
+    """Write a benchmark's numbers to ``path`` (JSON, indented; its folder made) and say so."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    print(f"wrote {path}")

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
 import statistics
@@ -37,7 +36,7 @@ from companion.core import core as cc  # noqa: E402
 from companion.core import fastcore  # noqa: E402
 from companion.core.params import WorldParams  # noqa: E402
 from sitl import loop  # noqa: E402
-from tools.bench import numba_compile_and_load_s  # noqa: E402
+from tools.bench import numba_compile_and_load_s, write_result  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "core.json"
 N_TICKS = 250   # 5 s of the circle at 50 Hz, all steady (the switch is at 50 s)
@@ -134,9 +133,7 @@ def main() -> None:
                     "load_average_1min": os.getloadavg()[0],
                     "processor": platform.processor() or platform.machine()},
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    print(f"wrote {args.out}")
+    write_result(args.out, result)
 
 
 if __name__ == "__main__":

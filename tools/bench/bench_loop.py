@@ -18,7 +18,6 @@ Writes the numbers to ``--out`` (JSON) and prints them.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import re
@@ -33,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 from companion import scenario  # noqa: E402
 from sitl import experiments, loop  # noqa: E402
 from sitl.run import DEFAULT_MISSION_START_S, run_end_to_end  # noqa: E402
+from tools.bench import write_result  # noqa: E402
 
 SUMMARY = re.compile(r"(\d+) ticks, (\d+) core ticks; compute median (\d+) us, p99 (\d+) us, "
                      r"max (\d+) us; with output median (\d+) us, p99 (\d+) us, max (\d+) us; "
@@ -106,9 +106,7 @@ def main(argv: list[str] | None = None) -> int:
               "sockets_over_in_process": sockets_rtf / inproc_rtf,
               "companion_tick": compute,
               "sockets_rms_m": doc["variants"][variant]["rms_m"]}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    print(f"wrote {args.out}")
+    write_result(args.out, result)
     return 0
 
 

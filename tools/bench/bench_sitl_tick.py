@@ -34,6 +34,7 @@ from sitl import sense, world  # noqa: E402
 from sitl.host import WorldHost  # noqa: E402
 from sitl.mavlink_autopilot import MavlinkAutopilot, Snapshot, TruthSample  # noqa: E402
 from sitl.rover_node import RoverCore  # noqa: E402
+from tools.bench import write_result  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "sitl_tick.json"
 N_TICKS = 2000
@@ -92,9 +93,7 @@ def main() -> None:
            "machine": platform.machine()}
     for k in ("noise_off_us", "noise_on_us"):
         print(k, json.dumps(res[k]))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write_result(args.out, res)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ RMS and sync with the batch's table to 1e-9.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -29,6 +28,7 @@ sys.path.insert(0, str(ROOT))
 from companion import scenario  # noqa: E402
 from companion.core.params import WorldParams  # noqa: E402
 from sitl import sweep, world  # noqa: E402
+from tools.bench import write_result  # noqa: E402
 from tools.reference_world import ScalarWorld  # noqa: E402
 
 
@@ -108,9 +108,7 @@ def main(argv: list[str] | None = None) -> int:
            "load_average_1min": os.getloadavg()[0], "spot_checks": len(picks),
            "spot_check_max_abs_diff": worst, "single_run_wall_s": single_wall,
            "summary": sweep.summary(rows)}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-    print(f"wrote {args.out}")
+    write_result(args.out, doc)
     return 0 if worst <= 1e-9 else 1
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
 import sys
@@ -32,7 +31,7 @@ import numpy as np  # noqa: E402
 
 from companion.core.params import WorldParams  # noqa: E402
 from sitl import world  # noqa: E402
-from tools.bench import numba_compile_and_load_s  # noqa: E402
+from tools.bench import numba_compile_and_load_s, write_result  # noqa: E402
 
 BATCHES = (1, 64, 1323)
 OUT = Path(__file__).resolve().parent / "results" / "world.json"
@@ -113,9 +112,7 @@ def main() -> None:
                     "numba": numba.__version__, "cpu_count": os.cpu_count(),
                     "processor": platform.processor() or platform.machine()},
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    print(f"wrote {args.out}")
+    write_result(args.out, result)
 
 
 if __name__ == "__main__":

@@ -26,6 +26,11 @@ import sys
 import time
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from tools.bench import write_result  # noqa: E402
+
 OUT = Path(__file__).resolve().parent / "results" / "zenoh_put.json"
 PAYLOAD_BYTES = 700
 GAP_S = 0.0007
@@ -113,9 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         med, p90 = statistics.median(xs), xs[int(0.9 * len(xs))]
         result[setting.replace(" ", "_")] = {"median_us": med, "p90_us": p90}
         print(f"{setting}: put median {med:.1f} µs, p90 {p90:.1f} µs")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    print(f"wrote {args.out}")
+    write_result(args.out, result)
     return 0
 
 
