@@ -727,6 +727,8 @@ class RoverNode:
         self._seq: dict[str, int] = {}
         self._gid: dict[str, bytes] = {}
         self._replies: collections.deque[bytes] = collections.deque(maxlen=64)
+        self._gets: list[Any] = []
+        """The FIFO channels of the arbiter polls in flight (:meth:`_drain_replies`)."""
         self._deferred = []
         self._unrecorded = []
         self._cmd_in: collections.deque[tuple[bytes, bytes | None]] = collections.deque(
@@ -759,19 +761,31 @@ class RoverNode:
         """Arbiter mode (module docstring): the rover's participant polls ``<ns>/arbiter``."""
         return self.core.use_arbiter(params)
 
-    def _on_reply(self, reply: Any) -> None:
-        # Zenoh's thread: only enqueue (deque.append is atomic); the tick feeds the participant
-        ok = reply.ok
-        if ok is None:
-            self.query_errors += 1
-        else:
-            self._replies.append(ok.payload.to_bytes())
-        # counted last (an int's += under the GIL; read by awaiting_replies): a reply counted
-        # in is in the deque
-        self.replies_in += 1
+    def _drain_replies(self) -> None:
+        """Take in what the polls in flight got so far: each poll's replies wait in its own
+        FIFO channel until the loop's thread reads them here -- no Python callback on Zenoh's
+        thread, which cost the poll 140 µs more on the caller (a ``get`` with a callback:
+        ~230 µs a call, with a channel ~90 µs, two sessions on loopback) and the GIL on
+        every reply. A channel closes when its query is done (replied, or timed out)."""
+        if not self._gets:
+            return
+        live = []
+        for rx in self._gets:
+            try:
+                while (reply := rx.try_recv()) is not None:
+                    ok = reply.ok
+                    if ok is None:
+                        self.query_errors += 1
+                    else:
+                        self._replies.append(ok.payload.to_bytes())
+                    self.replies_in += 1
+            except zenoh.ZError:   # "empty and closed": this poll is done
+                continue
+            live.append(rx)
+        self._gets = live
 
     replies_in = 0
-    """Replies (or errors) received from the arbiter, counted on Zenoh's thread."""
+    """Replies (or errors) received from the arbiter."""
 
     def prepare(self, now_s: float) -> None:
         """:meth:`RoverCore.prepare` (the serve loop's ``preparers``); with
@@ -798,6 +812,7 @@ class RoverNode:
     effect at the tick it was sent for."""
 
     def _take_replies(self, now_s: float) -> None:
+        self._drain_replies()
         while self._replies:
             self.core.arbiter_receive(self._replies.popleft(), now_s)
 
@@ -839,6 +854,7 @@ class RoverNode:
         the tick says it."""
         if self.arbiter_ahead:   # replies still queued now are for the tick after
             return self.core.leads_ahead
+        self._drain_replies()
         for payload in self._replies:
             try:
                 msg = arb.decode(payload)
@@ -852,6 +868,7 @@ class RoverNode:
     def awaiting_replies(self) -> int:
         """Polls of the latest tick without their reply yet (one arbiter answers each; an
         older poll that never got one -- a lost query, a dead arbiter -- is not waited for)."""
+        self._drain_replies()
         return max(0, self._tick_queries - (self.replies_in - self._replies_before))
 
     _tick_queries = 0
@@ -1001,9 +1018,10 @@ class RoverNode:
             for q in self.core.arbiter_outgoing(now_s):   # now_s was read before sending
                 self.queries += 1
                 try:
-                    self._session.get(self.core.keys.arbiter, self._on_reply, payload=q,
-                                      timeout=self.query_timeout_s,
-                                      consolidation=zenoh.ConsolidationMode.NONE)
+                    self._gets.append(self._session.get(
+                        self.core.keys.arbiter, zenoh.handlers.FifoChannel(4), payload=q,
+                        timeout=self.query_timeout_s,
+                        consolidation=zenoh.ConsolidationMode.NONE))
                     self._tick_queries += 1
                 except Exception as e:   # a failed poll is a lost poll; the lease decides
                     self.query_errors += 1
