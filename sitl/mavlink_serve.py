@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import logging
+import os
 import selectors
 import signal
 import socket
@@ -435,20 +436,29 @@ class Server:
 
     def _await(self, awaiting: Sequence[Callable[[], int]]) -> None:
         """Wait (at most :data:`LOCKSTEP_REPLY_WAIT_S` of wall time) until each of
-        ``awaiting`` reports 0."""
+        ``awaiting`` reports 0: polling, yielding the CPU at each poll (``os.sched_yield``:
+        Zenoh's threads, which deliver what is awaited, go first) for the first
+        ``lockstep_spin_s``, then in 50 µs sleeps. A sleep is no short wait: ``time.sleep``
+        of 50 µs lasts 136 µs here (the kernel's timer slack), and these waits are mostly
+        shorter than that."""
         waiting = [w for w in awaiting if w() > 0]
         if not waiting:
             return
         self.stats.zenoh_waits += 1
-        until = time.monotonic() + LOCKSTEP_REPLY_WAIT_S
+        now = time.monotonic()
+        until, spin_until = now + LOCKSTEP_REPLY_WAIT_S, now + self.lockstep_spin_s
         while any(w() > 0 for w in waiting):
-            if time.monotonic() >= until:
+            now = time.monotonic()
+            if now >= until:
                 self.stats.zenoh_wait_timeouts += 1
                 log.info("lockstep: waited %.0f ms for Zenoh at t=%.3f s in vain (%s)",
                           LOCKSTEP_REPLY_WAIT_S * 1e3, self.t_s,
                           ", ".join(getattr(w, "__name__", "?") for w in waiting if w() > 0))
                 return
-            time.sleep(50e-6)
+            if now < spin_until:
+                os.sched_yield()
+            else:
+                time.sleep(50e-6)
 
     def _advance(self) -> None:
         """Integrate the tick's physics at once, while the client computes its answer: the
