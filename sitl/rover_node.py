@@ -766,7 +766,8 @@ class RoverNode:
         FIFO channel until the loop's thread reads them here -- no Python callback on Zenoh's
         thread, which cost the poll 140 µs more on the caller (a ``get`` with a callback:
         ~230 µs a call, with a channel ~90 µs, two sessions on loopback) and the GIL on
-        every reply. A channel closes when its query is done (replied, or timed out)."""
+        every reply. A channel closes when its query is done (replied, or timed out); what
+        it holds stays readable after (a RingChannel drops it then: not usable here)."""
         if not self._gets:
             return
         live = []
@@ -1019,13 +1020,21 @@ class RoverNode:
                 self.queries += 1
                 try:
                     self._gets.append(self._session.get(
-                        self.core.keys.arbiter, zenoh.handlers.FifoChannel(4), payload=q,
+                        self.core.keys.arbiter, zenoh.handlers.FifoChannel(REPLY_CAPACITY),
+                        payload=q,
                         timeout=self.query_timeout_s,
                         consolidation=zenoh.ConsolidationMode.NONE))
                     self._tick_queries += 1
                 except Exception as e:   # a failed poll is a lost poll; the lease decides
                     self.query_errors += 1
                     log.debug("arbiter get failed: %s", e)
+
+
+REPLY_CAPACITY = 16
+"""Replies one arbiter poll's FIFO channel holds until the node's thread reads them (one
+arbiter answers one; more repliers on the key -- a second arbiter, a rogue one -- fill it,
+and Zenoh's receive then waits for the node's next tick to make room: the rover's cmd_vel
+comes late, and its 0.5 s deadline stops it)."""
 
 
 def _quietly(fn: Any) -> None:

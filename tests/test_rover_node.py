@@ -465,6 +465,47 @@ def test_a_pending_lead_grant_ends_the_cmd_vel_wait():
     assert node.awaiting_cmd_vel() == 0
 
 
+def test_poll_replies_are_drained_from_their_channels():
+    """The arbiter polls' replies wait in one FIFO channel per poll (no callback on Zenoh's
+    thread) until the node's thread drains them: replies and error replies are counted,
+    a closed channel (its query done) is dropped after what it held is read, an open one is
+    kept; what the polls got is what the participant is fed."""
+    import types
+
+    import zenoh
+
+    from sitl.rover_node import RoverNode
+
+    class Channel:
+        def __init__(self, items, closed):
+            self.items, self.closed = list(items), closed
+
+        def try_recv(self):
+            if self.items:
+                return self.items.pop(0)
+            if self.closed:
+                raise zenoh.ZError("channel is empty and closed")
+            return None
+
+    def ok(payload):
+        return types.SimpleNamespace(ok=types.SimpleNamespace(
+            payload=types.SimpleNamespace(to_bytes=lambda: payload)))
+
+    host = WorldHost(WorldParams(), np.array([0.0, 0.0, 6.2]), np.zeros(3))
+    node = RoverNode(host, zenoh.Config(), RoverNodeParams())   # not opened: no session
+    done = Channel([ok(b"a"), types.SimpleNamespace(ok=None)], closed=True)
+    waiting = Channel([], closed=False)
+    node._gets = [done, waiting]
+    node._tick_queries, node._replies_before = 2, 0
+    assert node.awaiting_replies() == 0          # a reply and an error: both polls answered
+    assert list(node._replies) == [b"a"] and node.replies_in == 2 and node.query_errors == 1
+    assert node._gets == [waiting]
+    waiting.items.append(ok(b"b"))
+    waiting.closed = True
+    node._drain_replies()
+    assert list(node._replies) == [b"a", b"b"] and node._gets == []
+
+
 def test_inputs_taken_before_the_burst_are_the_ticks_only():
     """Lockstep (``RoverNode.drive_after_burst``): ``take_inputs`` takes the tick's cmd_vel
     before the MAVLink burst and the tick, run after it, takes no more -- a command that
