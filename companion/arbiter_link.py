@@ -233,7 +233,7 @@ class ArbiterLink:
                     self.dropped += 1
                     continue
                 for b in self.host.answer(payload.to_bytes(), now):
-                    q.reply(self.key, b)
+                    q.reply(self.key, b, express=True)   # not held for a batch
             finally:
                 q.drop()   # finalize: the querier's get completes now
         # operator requests: each gets one reply, also before the clock starts (refused) and

@@ -893,11 +893,14 @@ class RoverNode:
                 topic_keys["cmd_vel_out"] = self.params.cmd_vel_out_key
             zid = str(s.info.zid()).encode()
             for topic, key in topic_keys.items():
+                # express: sent at once, not held for a batch (put ~15 µs instead of ~32
+                # on the caller, delivery ~30 µs sooner: two sessions on loopback); the
+                # companion pairs each tick with its odometry
                 self._pubs[topic] = s.declare_publisher(
                     key, encoding=zenoh.Encoding.APPLICATION_CDR,
                     reliability=zenoh.Reliability.RELIABLE,
                     congestion_control=zenoh.CongestionControl.DROP,
-                    priority=zenoh.Priority.DATA)
+                    priority=zenoh.Priority.DATA, express=True)
                 self._seq[topic] = 0
                 self._gid[topic] = hashlib.blake2b(zid + key.encode(), digest_size=16).digest()
             if self._recorder is not None:
@@ -1021,7 +1024,7 @@ class RoverNode:
                 try:
                     self._gets.append(self._session.get(
                         self.core.keys.arbiter, zenoh.handlers.FifoChannel(REPLY_CAPACITY),
-                        payload=q,
+                        payload=q, express=True,
                         timeout=self.query_timeout_s,
                         consolidation=zenoh.ConsolidationMode.NONE))
                     self._tick_queries += 1
