@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
 import sys
 import tempfile
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +24,30 @@ def numba_compile_and_load_s(module: str) -> tuple[float, float]:
                                text=True, check=True) for _ in range(2)]
     first, cached = (float(r.stdout.strip().splitlines()[-1]) for r in runs)
     return first, cached
+
+
+def run_loop_with_children(scenario: str, autopilot: str,
+                           prefix: Callable[[str], list[str]]) -> None:
+    """``skyleash-sitl run SCENARIO`` as :func:`sitl.run.run_end_to_end` runs it (figures off,
+    outputs in a temporary folder), each child's ``python`` arguments led by
+    ``prefix(name)`` -- ``name`` is ``"sitl"`` or ``"companion"`` -- e.g. a profiler's or a
+    tracer's (``profile_loop.py``, ``trace_loop.py``)."""
+    from sitl import run
+    original = run._process
+
+    @contextlib.contextmanager
+    def wrapped(cmd: Sequence[str], log_path: Path) -> Iterator[Any]:
+        name = "companion" if "companion" in cmd[:2] else "sitl"
+        with original([*prefix(name), *cmd], log_path) as proc:
+            yield proc
+
+    run._process = wrapped   # type: ignore[assignment]
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            run.run_end_to_end(scenario, Path(tmp) / "run", autopilot=autopilot,
+                               figures=False, progress=None)
+    finally:
+        run._process = original   # type: ignore[assignment]
 
 
 def write_result(path: Path, doc: Any) -> None:

@@ -12,18 +12,14 @@ processes down 2-3x: read the shares, not the absolute times (``bench_loop.py`` 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import pstats
 import sys
-import tempfile
-from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from sitl import run  # noqa: E402
+from tools.bench import run_loop_with_children  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,19 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--top", type=int, default=25, help="functions printed per process")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    original = run._process
-
-    @contextlib.contextmanager
-    def profiled(cmd: Sequence[str], log_path: Path) -> Iterator[Any]:
-        name = "companion" if "companion" in cmd[:2] else "sitl"
-        prof = args.out.resolve() / f"{name}.prof"
-        with original(["-m", "cProfile", "-o", str(prof), *cmd], log_path) as proc:
-            yield proc
-
-    run._process = profiled   # type: ignore[assignment]
-    with tempfile.TemporaryDirectory() as tmp:
-        run.run_end_to_end(args.scenario, Path(tmp) / "run", autopilot=args.autopilot,
-                           figures=False, progress=None)
+    out = args.out.resolve()
+    run_loop_with_children(args.scenario, args.autopilot,
+                           lambda name: ["-m", "cProfile", "-o", str(out / f"{name}.prof")])
     for name in ("sitl", "companion"):
         prof = args.out / f"{name}.prof"
         if not prof.exists():

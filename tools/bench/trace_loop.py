@@ -21,14 +21,12 @@ from __future__ import annotations
 
 import argparse
 import atexit
-import contextlib
 import importlib
 import pickle
 import runpy
 import sys
-import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -185,21 +183,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("out/trace"))
     args = ap.parse_args(args_in)
     args.out.mkdir(parents=True, exist_ok=True)
-    from sitl import run
-    original = run._process
-
-    @contextlib.contextmanager
-    def traced(cmd: Sequence[str], log_path: Path) -> Iterator[Any]:
-        name = "companion" if "companion" in cmd[:2] else "sitl"
-        pkl = args.out.resolve() / f"{name}.pkl"
-        with original(["-m", "tools.bench.trace_loop", "--child", str(pkl), *cmd],
-                      log_path) as proc:
-            yield proc
-
-    run._process = traced   # type: ignore[assignment]
-    with tempfile.TemporaryDirectory() as tmp:
-        run.run_end_to_end(args.scenario, Path(tmp) / "run", autopilot=args.autopilot,
-                           figures=False, progress=None)
+    from tools.bench import run_loop_with_children
+    out = args.out.resolve()
+    run_loop_with_children(
+        args.scenario, args.autopilot,
+        lambda name: ["-m", "tools.bench.trace_loop", "--child", str(out / f"{name}.pkl")])
     loaded: list[list[Event]] = []
     for name in ("sitl", "companion"):
         pkl = args.out / f"{name}.pkl"
