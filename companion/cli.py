@@ -112,6 +112,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "frame [m]")
     p.add_argument("--rate", type=positive_number, default=50.0, metavar="HZ",
                    help="control rate (also the core's control period)")
+    p.add_argument("--keep-unused-streams", action="store_true",
+                   help="leave PX4's default streams the companion does not read running "
+                   "(ATTITUDE_QUATERNION, ODOMETRY, VFR_HUD, POSITION_TARGET_LOCAL_NED; by "
+                   "default they are asked off: SET_MESSAGE_INTERVAL -1), for a link another "
+                   "reader shares")
     p.add_argument("--lockstep", action="store_true",
                    help="answer every telemetry tick as soon as it arrives (SITL lockstep) "
                    "instead of ticking on the wall clock")
@@ -206,7 +211,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     record = open(args.record, "wb") if args.record else None
     mav = MavlinkLink(url, autopilot=ap, sysid=args.sysid, target_system=args.target_system,
                       rate_hz=args.rate, hold_mode=args.hold_mode, record=record,
-                      signing=signing)
+                      signing=signing, quiet_unused_streams=not args.keep_unused_streams)
     log = logging.getLogger("skyleash.companion")
     try:
         try:

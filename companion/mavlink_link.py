@@ -56,6 +56,16 @@ CMD_NAV_TAKEOFF, CMD_DO_SET_MODE, CMD_ARM_DISARM, CMD_SET_MESSAGE_INTERVAL = 22,
 CMD_NAV_LAND = 21
 MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_ATTITUDE_TARGET = 30, 32, 83
 MSG_HIGHRES_IMU, MSG_EXTENDED_SYS_STATE, MSG_GLOBAL_POSITION_INT = 105, 245, 33
+MSG_ATTITUDE_QUATERNION, MSG_ODOMETRY, MSG_VFR_HUD, MSG_POSITION_TARGET_LOCAL_NED = 31, 331, 74, 85
+PX4_UNUSED_STREAMS: tuple[int, ...] = (MSG_ATTITUDE_QUATERNION, MSG_ODOMETRY, MSG_VFR_HUD,
+                                       MSG_POSITION_TARGET_LOCAL_NED)
+"""What PX4's onboard link streams by default (ATTITUDE_QUATERNION 50 Hz, ODOMETRY 30 Hz,
+VFR_HUD and POSITION_TARGET_LOCAL_NED 10 Hz: mavlink-facts §2.6) that the companion never reads
+(:data:`companion.mavlink_state.USED_MESSAGES`): asked off (SET_MESSAGE_INTERVAL -1) with the
+rates the companion needs, unless ``quiet_unused=False`` (``--keep-unused-streams``, for a
+link shared with another reader). 2.0 of the 10.7 frames a 50 Hz tick brings; with the SITL's
+ground truth kept off the wire too (serve ``--truth-to record``), the loop over sockets ran
+2.8 % faster (8 interleaved pairs, tools/bench/bench_loop.py's circle)."""
 # MAV_DATA_STREAM ids (ArduPilot's groups)
 STREAM_RAW_SENSORS, STREAM_EXTENDED_STATUS, STREAM_POSITION, STREAM_EXTRA1 = 1, 2, 6, 10
 STREAM_REQUEST_PERIOD_S = 5.0
@@ -125,13 +135,18 @@ Commands = list[tuple[int, tuple[float, ...]]]
 
 
 def stream_requests(autopilot: modes.AutopilotName, rate_hz: float, *,
-                    target_system: int = 1) -> tuple[list[Any], Commands]:
-    """(messages, commands) asking for the telemetry the companion needs at ``rate_hz``."""
+                    target_system: int = 1, quiet_unused: bool = True
+                    ) -> tuple[list[Any], Commands]:
+    """(messages, commands) asking for the telemetry the companion needs at ``rate_hz``;
+    ``quiet_unused``: and, from PX4, for none of :data:`PX4_UNUSED_STREAMS`."""
     us = 1e6 / rate_hz
     cmds: Commands = [
         (CMD_SET_MESSAGE_INTERVAL, (float(mid), interval, 0.0, 0.0, 0.0, 0.0, 0.0))
         for mid, interval in ((MSG_ATTITUDE, us), (MSG_LOCAL_POSITION_NED, us),
                               (MSG_ATTITUDE_TARGET, us), (MSG_EXTENDED_SYS_STATE, 2e5))]
+    if autopilot == "px4" and quiet_unused:
+        cmds += [(CMD_SET_MESSAGE_INTERVAL, (float(mid), -1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+                 for mid in PX4_UNUSED_STREAMS]
     msgs: list[Any] = []
     if autopilot == "ardupilot":
         hz = max(1, round(rate_hz))
@@ -147,8 +162,11 @@ class MavlinkLink:
     def __init__(self, url: MavlinkUrl, *, autopilot: str = "auto", sysid: int = 1,
                  compid: int = mav.MAV_COMP_ID_ONBOARD_COMPUTER, target_system: int = 1,
                  rate_hz: float = 50.0, hold_mode: str | None = None,
-                 record: BinaryIO | None = None, signing: LinkSigning | None = None) -> None:
+                 record: BinaryIO | None = None, signing: LinkSigning | None = None,
+                 quiet_unused_streams: bool = True) -> None:
         self.url = url
+        self.quiet_unused_streams = quiet_unused_streams
+        """Ask PX4 to stop :data:`PX4_UNUSED_STREAMS` (:func:`stream_requests`)."""
         self.signing = signing
         """MAVLink 2 signing (None: off): outgoing frames signed, incoming checked."""
         self.codec = Codec(sysid, compid, decode_only=frozenset(
@@ -379,7 +397,8 @@ class MavlinkLink:
                 and (self._streams_for != ap or self.cache.telemetry_age(now) > 0.5)
                 and now - self._last_streams_s >= STREAM_REQUEST_PERIOD_S):
             self._last_streams_s = now
-            msgs, cmds = stream_requests(ap, self.rate_hz, target_system=self.target_system)
+            msgs, cmds = stream_requests(ap, self.rate_hz, target_system=self.target_system,
+                                         quiet_unused=self.quiet_unused_streams)
             for m in msgs:
                 self._send(m)
             # every interval request, each its own command (the sender queues same-id

@@ -325,6 +325,19 @@ thrust, IMU, flight state, home altitude, notices), sent first, ATTITUDE last.""
 class MavlinkAutopilot:
     """One emulated autopilot (see the module docstring)."""
 
+    truth_on_wire = True
+    """Send the SITL-only ground truth (``TRUTH``: DEBUG_VECT / NAMED_VALUE_FLOAT) with the
+    streams. False (serve ``--truth-to record``): build it at its rate all the same, for
+    :meth:`take_truth_off_wire` -- the serve loop writes it to its recording only."""
+
+    def take_truth_off_wire(self) -> list[Any]:
+        """The ground-truth messages built since the last call and not sent (see
+        :attr:`truth_on_wire`)."""
+        out, self._truth_off_wire = self._truth_off_wire, []
+        return out
+
+    _truth_off_wire: list[Any]
+
     telemetry_faults: Any = None
     """A :class:`sitl.faults.TelemetryFaults` (serve's ``--fault sensor@…``): applied to each
     tick's messages; None sends them as they are."""
@@ -380,6 +393,7 @@ class MavlinkAutopilot:
         self._last_text: dict[str, float] = {}
         self._ping_seq = 0
         self._rest_carry: list[Any] = []
+        self._truth_off_wire = []
         """What :meth:`tick_control` built that is not control, for :meth:`tick_rest`."""
         self._builders: dict[str, Callable[[Snapshot], list[Any]]] = {
             "HEARTBEAT": lambda s: [self.heartbeat()],
@@ -468,7 +482,10 @@ class MavlinkAutopilot:
             period = 1.0 / hz
             due = self._next_due.get(name, now)
             if now + 1e-9 >= due:
-                out.extend(self._builders[name](self._snap))
+                if name == "TRUTH" and not self.truth_on_wire:
+                    self._truth_off_wire.extend(self._builders[name](self._snap))
+                else:
+                    out.extend(self._builders[name](self._snap))
                 self._next_due[name] = due + period if due + period > now else now + period
         if self.telemetry_faults is not None:   # sensor faults on the wire (sitl/faults.py)
             out = self.telemetry_faults.apply(now, out)

@@ -308,6 +308,10 @@ class Server:
         self.signing = signing
         """MAVLink 2 signing on every link (None: off): out signed, in checked first."""
         self._codec = Codec(autopilot.sysid, autopilot.compid)
+        self._record_codec = Codec(autopilot.sysid, autopilot.compid)
+        """Encodes what is recorded but not sent (the ground truth off the wire,
+        ``MavlinkAutopilot.truth_on_wire``): a sequence of its own, so the frames on the wire
+        count theirs without a gap."""
         self.stats = ServeStats()
         self.links: list[_Link] = []
         self._sel: selectors.BaseSelector | None = None
@@ -422,6 +426,11 @@ class Server:
             self._await(self._answered_first)
         self._send(control)
         self._send(self.ap.tick_rest(self.t_s))
+        off_wire = self.ap.take_truth_off_wire()
+        if off_wire and self._record is not None:
+            t_us = int(time.time() * 1e6)
+            for msg in off_wire:
+                self._record.write_frame(t_us, self._record_codec.encode(msg))
         for f in self._late_tickers:
             f(self.t_s)
 

@@ -141,7 +141,10 @@ def _commands(plan: RunPlan, sc: scenario.Scenario,
              "--rover-start", f"{r0[0]!r},{r0[1]!r},{heading!r}",
              "--record", str(plan.out / "quad.tlog"),
              "--rover-record", str(plan.out / "rover.mcap"),
-             "--seed", str(plan.seed), "--duration", repr(end_s), "--truth-rate", "50"]
+             "--seed", str(plan.seed), "--duration", repr(end_s),
+             # the metrics' true tether force, every tick, into quad.tlog only: the
+             # companion never reads it, so it stays off the wire (4 frames a tick)
+             "--truth-rate", "50", "--truth-to", "record"]
     for k, v in plan.world_overrides.items():
         serve += ["--param", f"{k}={v}"]
     serve += list(plan.serve_extra)

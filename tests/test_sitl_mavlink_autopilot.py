@@ -403,6 +403,22 @@ def test_truth_messages():
     nv = {m.name: m.value for m in out if m.get_type() == "NAMED_VALUE_FLOAT"}
     assert nv["TETHER_L"] == pytest.approx(6.5)
     assert nv["TETHER_T"] == pytest.approx(math.sqrt(14))
+    assert b.ap.take_truth_off_wire() == []
+
+
+def test_truth_off_the_wire_is_built_for_the_recording():
+    """``truth_on_wire = False`` (serve ``--truth-to record``): the tick's streams carry no
+    ground truth; the same four messages, at the same rate, wait in take_truth_off_wire."""
+    b = Bench("px4")
+    b.ap.truth_on_wire = False
+    b.ap.observe(b.t, tel(), TruthSample(np.array([1.0, 2.0, -3.0]), 6.5,
+                                          np.array([4.0, 5.0, 0.0])))
+    _, out = b.ap.tick(b.t)
+    assert not {m.get_type() for m in out} & {"DEBUG_VECT", "NAMED_VALUE_FLOAT"}
+    off = b.ap.take_truth_off_wire()
+    assert [m.name for m in off] == ["TETHER_F", "ROVER", "TETHER_L", "TETHER_T"]
+    assert (off[0].x, off[0].y, off[0].z) == (2.0, 1.0, 3.0)
+    assert b.ap.take_truth_off_wire() == []
 
 
 def test_param_protocol_px4_bytewise_and_refusals():

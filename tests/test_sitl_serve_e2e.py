@@ -6,6 +6,7 @@ SIGKILL) in a ``finally``; ports are chosen free at run time on 127.0.0.1.
 
 from __future__ import annotations
 
+import itertools
 import math
 import queue
 import re
@@ -281,3 +282,34 @@ def test_udpin_endpoint_survives_bad_input(tmp_path):
         assert proc.poll() is None
     summary = log.read_text()
     assert "refusals" in summary and "bad frames" in summary
+
+
+@pytest.mark.timeout(60)
+def test_truth_to_record_keeps_the_ground_truth_off_the_wire(tmp_path):
+    """``--truth-to record``: a client sees the PX4 streams with a gapless sequence and no
+    ground truth; the recording has the truth at ``--truth-rate``. Without ``--record`` the
+    flag is refused (exit 2, the reason on stderr)."""
+    bad = subprocess.run([sys.executable, "-m", "sitl", "serve", "--no-rover", "--truth-to",
+                          "record"], capture_output=True, text=True, timeout=30)
+    assert bad.returncode == 2 and "--truth-to record needs --record" in bad.stderr
+    port = free_port()
+    tlog = tmp_path / "quad.tlog"
+    with serve(["--realtime", "--speedup", "2", "--no-rover", "--truth-rate", "50",
+                "--truth-to", "record", "--mavlink", f"udpout:127.0.0.1:{port}",
+                "--record", str(tlog)], tmp_path / "serve.log") as proc:
+        c = Client(udp_port=port)
+        try:
+            c.wait_for(lambda m: m.get_type() == "ATTITUDE", 15, "streams")
+            got = c.poll(1.0)
+        finally:
+            c.close()
+        assert proc.poll() is None
+    kinds = {m.get_type() for m in got}
+    assert "ATTITUDE" in kinds and not kinds & {"DEBUG_VECT", "NAMED_VALUE_FLOAT"}
+    seqs = [m.get_seq() for m in got if m.get_srcComponent() == 1]
+    assert len(seqs) > 100 and all((b - a) % 256 == 1 for a, b in itertools.pairwise(seqs))
+    from protocols.mavlink.codec import Frame
+    from protocols.mavlink.tlog import TlogReader
+    names = [e.item.msg.name for e in TlogReader().read_all(tlog.read_bytes())
+             if isinstance(e.item, Frame) and e.item.msg.get_type() == "DEBUG_VECT"]
+    assert names.count("TETHER_F") > 50 and names.count("ROVER") == names.count("TETHER_F")

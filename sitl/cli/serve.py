@@ -65,6 +65,10 @@ def add_parser(sub: Any) -> None:
                    help="seed of random fault schedules (gusts@…); default --seed")
     p.add_argument("--truth-rate", type=float, default=10.0, metavar="HZ",
                    help="SITL-only ground truth (DEBUG_VECT / NAMED_VALUE_FLOAT); 0 = off")
+    p.add_argument("--truth-to", choices=("wire", "record"), default="wire",
+                   help="where the ground truth goes: with the streams (wire), or only into "
+                   "--record's tlog (record: the main job's metrics read it there, the "
+                   "companion never does)")
     p.add_argument("--quad-start", type=lambda s: _xy(s, 2), default=[0.0, 0.0],
                    metavar="X,Y", help="quad's start on the ground, ENU [m] (home)")
     p.add_argument("--rover-start", type=lambda s: _xy(s, 3), default=[-1.0, 0.0, 0.0],
@@ -130,6 +134,9 @@ def run(args: argparse.Namespace) -> int:
                           ("max_accel_m_s2", "SIM_ENV_ACC")):
             if f"gate.{name}" in overrides:   # the autopilot's PARAM_SET-able face of it
                 ap_over[sim] = float(getattr(args.envelope, name))
+        if args.truth_to == "record" and not args.record:
+            raise ValueError("--truth-to record needs --record FILE.tlog (the ground truth "
+                             "would go nowhere)")
         wp, _ = apply_overrides(WorldParams(), cc.CoreParams(), world_over)
         n = round(args.tick / wp.physics_dt_s)
         if n < 1 or abs(n * wp.physics_dt_s - args.tick) > 1e-9:
@@ -169,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
                           envelope=args.envelope)
     if plan.sensors:
         ap.telemetry_faults = faults.TelemetryFaults(plan.sensors)
+    ap.truth_on_wire = args.truth_to == "wire"
     record = open(args.record, "wb") if args.record else None
     try:
         with contextlib.ExitStack() as stack:
