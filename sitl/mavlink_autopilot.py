@@ -321,6 +321,11 @@ CONTROL_STREAMS = frozenset({
 """The part of a tick's burst a companion controller reads every tick (attitude, position,
 thrust, IMU, flight state, home altitude, notices), sent first, ATTITUDE last."""
 
+SNAPSHOT_STREAMS = CONTROL_STREAMS - {"STATUSTEXT", "HEARTBEAT", "SYS_STATUS",
+                                      "EXTENDED_SYS_STATE"}
+"""The control streams the estimator's snapshot alone decides (not the flight-mode rules):
+:meth:`MavlinkAutopilot.prepare_control` builds them ahead."""
+
 
 class MavlinkAutopilot:
     """One emulated autopilot (see the module docstring)."""
@@ -419,6 +424,7 @@ class MavlinkAutopilot:
 
     def observe(self, now: float, tel: QuadTelemetry, truth: TruthSample | None = None) -> None:
         """Give the estimator's view at ``now`` (call once per tick before :meth:`tick`)."""
+        self._drop_prepared()
         prev = self._snap
         dt = now - prev.t_s if prev is not None else 0.0
         self._snap = Snapshot.from_telemetry(now, tel, self.home_enu_m,
@@ -426,6 +432,30 @@ class MavlinkAutopilot:
         self._view = VehicleView(pos_m=tel.pos_m[0].copy(), vel_m_s=tel.vel_m_s[0].copy(),
                                  yaw_rad=float(tel.att_rad[0, 2]))
         self._truth = truth
+
+    def prepare_control(self, now: float) -> list[Any]:
+        """Build, ahead of the tick at ``now``, the control streams due then that the snapshot
+        alone decides (:data:`SNAPSHOT_STREAMS`; call after :meth:`observe`): the tick's
+        :meth:`tick_control` then sends these very messages -- the same values, in the same
+        order -- unless something other than a position target is received meanwhile (a
+        command, a rate change: then it builds them afresh). The serve loop calls this while
+        the client computes, so that the tick's burst is ready when the answer comes."""
+        self._drop_prepared()
+        saved = dict(self._next_due)
+        built: dict[str, list[Any]] = {}
+        for name in self.streams_hz:
+            if name in SNAPSHOT_STREAMS:
+                built[name] = self._due_one(now, name)
+        self._prepared = (now, built, saved)
+        return [m for msgs in built.values() for m in msgs]
+
+    _prepared: tuple[float, dict[str, list[Any]], dict[str, float]] | None = None
+
+    def _drop_prepared(self) -> None:
+        """Forget :meth:`prepare_control`'s messages; their streams become due again."""
+        if self._prepared is not None:
+            self._next_due = self._prepared[2]
+            self._prepared = None
 
     def _vs(self) -> VehicleView:
         if self._view is None:
@@ -456,7 +486,12 @@ class MavlinkAutopilot:
         out: list[Any] = [self.statustext(sev, text) for sev, text in res.notices]
         for _sev, text in res.notices:
             log.info("t=%.2f %s", now, text)
-        out += self._due(now, control=True)
+        prepared = self._prepared
+        if prepared is not None and prepared[0] != now:
+            self._drop_prepared()
+            prepared = None
+        self._prepared = None
+        out += self._due(now, control=True, prepared=None if prepared is None else prepared[1])
         # the lockstep contract: the control part ends with the tick's ATTITUDE, so a client
         # that answers on a new ATTITUDE time_boot_ms has every control message of the tick
         # already (UDP on loopback and TCP keep the order)
@@ -471,25 +506,39 @@ class MavlinkAutopilot:
         return rest + [m for m in self._due(now, control=False)
                        if m.get_type() not in CONTROL_STREAMS]
 
-    def _due(self, now: float, *, control: bool) -> list[Any]:
+    def _due(self, now: float, *, control: bool,
+             prepared: dict[str, list[Any]] | None = None) -> list[Any]:
         """The messages of the streams due at ``now`` whose name is (``control``) or is not
-        in :data:`CONTROL_STREAMS`, sensor faults applied."""
-        assert self._snap is not None
+        in :data:`CONTROL_STREAMS`, sensor faults applied; a stream in ``prepared``
+        (:meth:`prepare_control`'s, for this ``now``) gives the messages built then."""
         out: list[Any] = []
-        for name, hz in self.streams_hz.items():
-            if hz <= 0 or (name in CONTROL_STREAMS) is not control:
+        for name in self.streams_hz:
+            if (name in CONTROL_STREAMS) is not control:
                 continue
-            period = 1.0 / hz
-            due = self._next_due.get(name, now)
-            if now + 1e-9 >= due:
-                if name == "TRUTH" and not self.truth_on_wire:
-                    self._truth_off_wire.extend(self._builders[name](self._snap))
-                else:
-                    out.extend(self._builders[name](self._snap))
-                self._next_due[name] = due + period if due + period > now else now + period
-        if self.telemetry_faults is not None:   # sensor faults on the wire (sitl/faults.py)
-            out = self.telemetry_faults.apply(now, out)
+            if prepared is not None and name in prepared:
+                out.extend(prepared[name])
+            elif name == "TRUTH" and not self.truth_on_wire:
+                self._truth_off_wire.extend(self._due_one(now, name))
+            else:
+                out.extend(self._due_one(now, name))
         return out
+
+    def _due_one(self, now: float, name: str) -> list[Any]:
+        """Stream ``name``'s messages if it is due at ``now`` (then its next time is set),
+        sensor faults applied; else none."""
+        assert self._snap is not None
+        hz = self.streams_hz[name]
+        if hz <= 0:
+            return []
+        period = 1.0 / hz
+        due = self._next_due.get(name, now)
+        if now + 1e-9 < due:
+            return []
+        msgs = self._builders[name](self._snap)
+        self._next_due[name] = due + period if due + period > now else now + period
+        if self.telemetry_faults is not None:   # sensor faults on the wire (sitl/faults.py)
+            msgs = self.telemetry_faults.apply(now, msgs)
+        return msgs
 
     # -- receiving ----------------------------------------------------------------------
 
@@ -499,6 +548,8 @@ class MavlinkAutopilot:
         with a refusal where the protocol has one."""
         kind = msg.get_type()
         self.stats[f"rx:{kind}"] += 1
+        if kind not in ("SET_POSITION_TARGET_LOCAL_NED", "HEARTBEAT"):
+            self._drop_prepared()   # a command or a rate change may change what is due
         refused = gate.check_message_type(kind, gate.SITL_RX)
         handler = getattr(self, f"_on_{kind.lower()}", None) if refused is None else None
         if handler is None:

@@ -70,6 +70,13 @@ CPU burnt on a client that has stopped. Only while engaged in lockstep; the poll
 (sched_yield), so the Zenoh threads run as soon as they have work."""
 
 
+PACKED_AHEAD = "_skyleash_packed_ahead"
+"""The attribute :meth:`Server._advance` puts on each message the autopilot builds ahead of
+its tick (``MavlinkAutopilot.prepare_control``): the frame packed then, without its sequence
+number (``Codec.encode_unsequenced``); :meth:`Server._send` numbers it
+(``Codec.sequence``) -- byte for byte what encoding it at send time gives."""
+
+
 class ExitStatus(enum.Enum):
     DURATION = "duration reached"
     INTERRUPTED = "interrupted"
@@ -363,8 +370,11 @@ class Server:
 
     def _send(self, msgs: Sequence[Any]) -> None:
         # encode the whole burst first, then send it back to back: a client woken by the
-        # first datagram finds the rest of the tick already there
-        raws = [self._codec.encode(msg) for msg in msgs]
+        # first datagram finds the rest of the tick already there; a message packed ahead
+        # (_advance: the tick's control streams) only gets its sequence number and CRC now
+        seq, enc = self._codec.sequence, self._codec.encode
+        raws = [seq(pre) if (pre := getattr(msg, PACKED_AHEAD, None)) is not None else enc(msg)
+                for msg in msgs]
         if self.signing is not None:
             raws = [self.signing.sign(raw) for raw in raws]
         for raw in raws:
@@ -479,6 +489,8 @@ class Server:
         meanwhile is handled against it (it is the state the next tick's answer acts on)."""
         self.host.advance(self.tick_dt_s)
         self._observe()
+        for msg in self.ap.prepare_control(self.host.t_s):
+            setattr(msg, PACKED_AHEAD, self._codec.encode_unsequenced(msg))
         for f in self._preparers:
             f(self.host.t_s)
 

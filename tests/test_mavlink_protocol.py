@@ -80,6 +80,35 @@ def test_encode_matches_pymavlink_send_bytes_and_seq():
     assert ours.seq == 300 % 256 and ours.stats.sent == 300
 
 
+@given(st.lists(st.integers(0, 4), min_size=1, max_size=40), st.integers(0, 255))
+def test_packed_ahead_then_sequenced_is_encode_byte_for_byte(order, start_seq):
+    """encode_unsequenced() now, sequence() later (other frames encoded between, the seq
+    wrapping) = encode() at the time it is sequenced, for every message and seq; the
+    sequence is left alone by the first and advanced by the second, as by encode()."""
+    ahead, ref = Codec(1, 1), Codec(1, 1)
+    ahead._mav.seq = ref._mav.seq = start_seq
+    packed = [ahead.encode_unsequenced(sample_messages()[i]) for i in order]
+    assert ahead.seq == start_seq
+    for k, (i, raw) in enumerate(zip(order, packed, strict=True)):
+        if k % 3 == 2:   # a frame encoded the usual way in between
+            assert ahead.encode(sample_messages()[4]) == ref.encode(sample_messages()[4])
+        assert ahead.sequence(raw) == ref.encode(sample_messages()[i])
+    assert ahead.seq == ref.seq and ahead.stats.sent == ref.stats.sent
+
+
+def test_sequence_refuses_what_encode_unsequenced_does_not_give():
+    c = Codec(1, 1)
+    raw = c.encode_unsequenced(sample_messages()[0])
+    for bad in (raw[:5], b"\xfe" + raw[1:], raw[:2] + bytes((raw[2] | 1,)) + raw[3:],
+                raw[:7] + b"\xff\xff\xff" + raw[10:]):
+        with pytest.raises(LocalProtocolError):
+            c.sequence(bad)
+    assert c.seq == 0
+    with pytest.raises(LocalProtocolError):
+        c.encode_unsequenced(mav.MAVLink_heartbeat_message(300, 12, 0, 0, 0, 3))
+    assert c.seq == 0
+
+
 def test_round_trip_exact_fields():
     raw = stream(1)
     frames = [e for e in Codec().receive_frames(raw) if isinstance(e, Frame)]

@@ -514,3 +514,68 @@ def test_takeoff_and_land_in_the_world(personality):
     step(int(8 / DT))
     assert host.x[0, 10] == 0.0 and not host.motors_on and ap.modes.phase is Phase.ON_GROUND
     assert not ap.modes.armed                                  # disarmed on touchdown
+
+
+def _twins(n_ticks: int, between=None, prepare: bool = True) -> tuple[list, list]:
+    """Two PX4 autopilots flown alike, the second with prepare_control before each tick
+    (``between(ap, t)`` runs after it); their bursts, packed by one codec each."""
+    out = []
+    for ahead in (False, prepare):
+        ap = MavlinkAutopilot("px4", tick_dt_s=DT)
+        codec = mavlink.MAVLink(None, 1, 1)
+        bursts = []
+        for k in range(n_ticks):
+            t = round(k * DT, 9)
+            ap.observe(t, tel((0.1 * k, 0.0, 1.0), vel=(0.5, 0.0, 0.0), yaw=0.01 * k))
+            if ahead:
+                ap.prepare_control(t)
+            if between is not None:
+                between(ap, t, k)
+            _, control = ap.tick_control(t)
+            bursts.append([m.pack(codec) for m in control + ap.tick_rest(t)])
+        out.append(bursts)
+    return out[0], out[1]
+
+
+def test_prepared_control_burst_is_the_burst_built_at_the_tick():
+    """prepare_control ahead of every tick: the same frames, in the same order, as building
+    each tick's burst at the tick -- over 120 ticks of every stream's rate."""
+    plain, ahead = _twins(120)
+    assert plain == ahead
+    assert sum(len(b) for b in plain) > 120 * 5
+
+
+def test_a_command_between_prepare_and_tick_rebuilds_the_burst():
+    """A SET_MESSAGE_INTERVAL received after prepare_control (ATTITUDE at 10 Hz from tick
+    40): the tick's burst follows the new rate, as it does without preparing; a position
+    target or a HEARTBEAT in between keeps the prepared messages."""
+    def between(ap, t, k):
+        if k == 40:
+            ap.receive(_MAV.command_long_encode(1, 1, 511, 0, 30, 100_000, 0, 0, 0, 0, 0), t,
+                       GCS)
+        ap.receive(_MAV.heartbeat_encode(6, 8, 0, 0, 0), t, GCS)
+    plain, ahead = _twins(80, between)
+    assert plain == ahead
+    n_att = [sum(1 for raw in b if raw[7] == 30) for b in plain[41:]]
+    assert sum(n_att) == 7            # 10 Hz from tick 40: ticks 45, 50, ..., 75
+    ap = MavlinkAutopilot("px4", tick_dt_s=DT)
+    ap.observe(0.0, tel())
+    kept = ap.prepare_control(0.0)
+    ap.receive(_MAV.heartbeat_encode(6, 8, 0, 0, 0), 0.0, GCS)
+    _, control = ap.tick_control(0.0)
+    assert all(any(m is k for m in control) for k in kept)
+
+
+def test_a_prepared_burst_for_another_time_is_not_sent():
+    """prepare_control for t, then a new observation and the tick at t + dt: built afresh,
+    for t + dt, and each stream due only once."""
+    ap = MavlinkAutopilot("px4", tick_dt_s=DT)
+    ap.observe(0.0, tel())
+    stale = ap.prepare_control(0.0)
+    ap.observe(DT, tel((1.0, 0.0, 0.0)))
+    _, control = ap.tick_control(DT)
+    assert not any(m is s for m in control for s in stale)
+    atts = [m for m in control if m.get_type() == "ATTITUDE"]
+    assert len(atts) == 1 and atts[0].time_boot_ms == 20
+    lpn = [m for m in control if m.get_type() == "LOCAL_POSITION_NED"]
+    assert len(lpn) == 1 and lpn[0].y == pytest.approx(1.0)   # ENU x -> NED y

@@ -229,6 +229,10 @@ class FrameClassifier:
         ``BadFrame(NOT_DECODED)``: pymavlink's decode is ~30 µs a frame, and a companion
         that uses 4 of the 20 messages an autopilot streams need not pay it for the rest."""
 
+    def frame_crc(self, body: bytes, crc_extra: int) -> int:
+        """The CRC of a frame whose ``header[1:] + payload`` is ``body``."""
+        return self._crc(body, crc_extra)
+
     def classify(self, raw: bytes, hdr: FrameHeader) -> Frame | BadFrame:
         if hdr.version == 2 and hdr.incompat_flags & ~IFLAG_SIGNED:
             return BadFrame(BadReason.BAD_HEADER, raw, f"incompat_flags 0x{hdr.incompat_flags:02x}")
@@ -427,6 +431,40 @@ class Codec:
         self._mav.seq = (self._mav.seq + 1) % 256
         self.stats.sent += 1
         return bytes(raw)
+
+    def encode_unsequenced(self, msg: Any) -> bytes:
+        """:meth:`encode`'s frame packed ahead of its turn on the wire: with seq 0, the
+        sequence left where it is. :meth:`sequence` gives it its number (and CRC) when it
+        goes out -- so a sender can pack a message while it waits, and the frames on the
+        wire still count up in the order they are sent. Raises as :meth:`encode` does."""
+        saved = self._mav.seq
+        self._mav.seq = 0
+        try:
+            raw = msg.pack(self._mav)
+        except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
+            name = msg.get_type() if hasattr(msg, "get_type") else type(msg).__name__
+            raise LocalProtocolError(f"cannot encode {name}: {exc}") from exc
+        finally:
+            self._mav.seq = saved
+        return bytes(raw)
+
+    def sequence(self, raw: bytes) -> bytes:
+        """An unsigned MAVLink 2 frame of :meth:`encode_unsequenced` with the next sequence
+        number and the CRC that goes with it -- byte for byte what :meth:`encode` of the
+        message gives now; advances the sequence as :meth:`encode` does."""
+        if len(raw) < HEADER_LEN_V2 + CRC_LEN or raw[0] != MAGIC_V2 or raw[2] & IFLAG_SIGNED:
+            raise LocalProtocolError("sequence() takes an unsigned MAVLink 2 frame")
+        msgtype = self._classifier.dialect.mavlink_map.get(raw[7] | (raw[8] << 8)
+                                                           | (raw[9] << 16))
+        if msgtype is None:
+            raise LocalProtocolError("sequence(): unknown message id")
+        seq = self._mav.seq
+        end = len(raw) - CRC_LEN
+        body = raw[1:4] + bytes((seq,)) + raw[5:end]
+        crc = self._classifier.frame_crc(body, msgtype.crc_extra)
+        self._mav.seq = (seq + 1) % 256
+        self.stats.sent += 1
+        return b"%c%s%s" % (MAGIC_V2, body, struct.pack("<H", crc))
 
     # -- receiving -------------------------------------------------------------------
 
