@@ -109,6 +109,43 @@ def test_sequence_refuses_what_encode_unsequenced_does_not_give():
     assert c.seq == 0
 
 
+def _plain_message_ids(dialect):
+    """The message ids the classifier builds itself (no arrays, no strings)."""
+    c = Codec(dialect=dialect)._classifier
+    return [i for i, t in sorted(dialect.mavlink_map.items())
+            if c._plain_layout(i, t) is not None]
+
+
+@pytest.mark.parametrize("dialect", [mav, ardupilotmega], ids=["common", "ardupilotmega"])
+def test_plain_decode_builds_what_pymavlink_decode_builds(dialect):
+    """Every message of the dialect without arrays or strings (the classifier's own decode,
+    ``_decode_plain``), with distinct field values and with trailing zeros trimmed: the same
+    fields, header, buffers, CRC and flags as pymavlink's ``MAVLink.decode``."""
+    ids = _plain_message_ids(dialect)
+    assert {30, 32, 33, 84, 105} <= set(ids) and 83 not in ids and 253 not in ids
+    for msgid in ids:
+        cls = dialect.mavlink_map[msgid]
+        for variant in range(2):
+            values = []
+            for k, ftype in enumerate(cls.fieldtypes):
+                if variant:   # all zero: a MAVLink 2 payload of one byte
+                    values.append(0)
+                elif ftype in ("float", "double"):
+                    values.append(1.25 + k)
+                else:
+                    values.append(k + 1)
+            raw = Codec(3, 4, dialect=dialect).encode(cls(*values))
+            ours = Codec(dialect=dialect).decode_frame(raw)
+            ref = dialect.MAVLink(None, 0, 0).decode(bytearray(raw))
+            assert isinstance(ours, Frame), (cls.msgname, ours)
+            m = ours.msg
+            assert type(m) is type(ref) and m.to_dict() == ref.to_dict(), cls.msgname
+            assert m._header.__dict__ == ref._header.__dict__
+            assert (m._msgbuf, m._payload, m._crc, m._signed) == \
+                (ref._msgbuf, ref._payload, ref._crc, ref._signed)
+            assert (m.get_seq(), m.get_srcSystem(), m.get_srcComponent()) == (0, 3, 4)
+
+
 def test_round_trip_exact_fields():
     raw = stream(1)
     frames = [e for e in Codec().receive_frames(raw) if isinstance(e, Frame)]

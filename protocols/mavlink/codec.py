@@ -228,6 +228,45 @@ class FrameClassifier:
         """Message ids to decode (None: all). Others are CRC-checked and reported as
         ``BadFrame(NOT_DECODED)``: pymavlink's decode is ~30 µs a frame, and a companion
         that uses 4 of the 20 messages an autopilot streams need not pay it for the rest."""
+        self._plain: dict[int, tuple[Any, struct.Struct, tuple[int, ...]] | None] = {}
+
+    def _plain_layout(self, msgid: int, msgtype: Any) -> tuple[Any, struct.Struct,
+                                                              tuple[int, ...]] | None:
+        """(class, payload struct, wire order) of a message with neither arrays nor strings
+        (ATTITUDE, LOCAL_POSITION_NED, HIGHRES_IMU, SET_POSITION_TARGET_LOCAL_NED, ...),
+        which :meth:`_decode_plain` builds; None for the others (pymavlink decodes them)."""
+        if msgid not in self._plain:
+            fmt = msgtype.unpacker.format
+            fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
+            plain = (sum(msgtype.lengths) == len(msgtype.lengths)
+                     and not any(c in fmt for c in "sc"))
+            self._plain[msgid] = ((msgtype, msgtype.unpacker, tuple(msgtype.orders))
+                                  if plain else None)
+        return self._plain[msgid]
+
+    def _decode_plain(self, raw: bytes, hdr: FrameHeader, layout: tuple[Any, struct.Struct,
+                                                                        tuple[int, ...]],
+                      wire_crc: int) -> Any:
+        """What pymavlink's ``MAVLink.decode`` builds for an unsigned MAVLink 2 frame whose
+        CRC was checked already (its fields, ``_header``, ``_msgbuf``, ``_payload``,
+        ``_crc``, ``_signed``: tests/test_mavlink_protocol.py compares them for every such
+        message of the dialect), without checking that CRC a second time: ~2 µs instead of
+        ~5 µs a frame."""
+        msgtype, unpacker, order = layout
+        end = HEADER_LEN_V2 + hdr.payload_len
+        mbuf = raw[HEADER_LEN_V2:end]
+        if len(mbuf) < unpacker.size:   # MAVLink 2 trims trailing zeros of the payload
+            mbuf += bytes(unpacker.size - len(mbuf))
+        t = unpacker.unpack(mbuf[:unpacker.size])
+        m = msgtype(*[t[i] for i in order])
+        m._signed = False
+        m._msgbuf = bytearray(raw)
+        m._payload = bytearray(raw[6:end])
+        m._crc = wire_crc
+        m._header = self.dialect.MAVLink_header(hdr.msgid, hdr.incompat_flags, hdr.compat_flags,
+                                                hdr.payload_len, hdr.seq, hdr.sysid,
+                                                hdr.compid)
+        return m
 
     def frame_crc(self, body: bytes, crc_extra: int) -> int:
         """The CRC of a frame whose ``header[1:] + payload`` is ``body``."""
@@ -249,7 +288,10 @@ class FrameClassifier:
         if self.decode_only is not None and hdr.msgid not in self.decode_only:
             return BadFrame(BadReason.NOT_DECODED, raw, f"msgid {hdr.msgid}", hdr)
         try:
-            msg = self._mav.decode(bytearray(raw))
+            layout = (self._plain_layout(hdr.msgid, msgtype)
+                      if hdr.version == 2 and not hdr.incompat_flags else None)
+            msg = (self._decode_plain(raw, hdr, layout, wire_crc) if layout is not None
+                   else self._mav.decode(bytearray(raw)))
         except (self.dialect.MAVError, struct.error, ValueError, TypeError, IndexError) as exc:
             return BadFrame(BadReason.BAD_PAYLOAD, raw, f"msgid {hdr.msgid}: {exc}")
         return Frame(msg, raw, hdr)
