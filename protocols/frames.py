@@ -346,6 +346,14 @@ def quat_enu_flu_to_yaw_enu(q_enu_flu_wxyz: ArrayLike) -> float | FloatArray:
         [-π, π): the direction of the body x axis projected on the horizontal plane.
         A Python float for a single quaternion.
     """
+    if type(q_enu_flu_wxyz) is tuple and len(q_enu_flu_wxyz) == 4 \
+            and all(type(c) is float for c in q_enu_flu_wxyz):
+        # one quaternion of Python floats (a decoded Odometry's): the same operations on
+        # floats, numpy's arctan2 (libm's differs in the last bit), ~5x faster than the
+        # array path (the same bits: tests/test_frames.py)
+        w, x, y, z = q_enu_flu_wxyz
+        return wrap_pi(float(np.arctan2(2.0 * (w * z + x * y),
+                                        w * w + x * x - y * y - z * z)))
     q = _quat(q_enu_flu_wxyz, "q_enu_flu_wxyz")
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     # The w²+x²-y²-z² form (not 1-2(y²+z²)) keeps this right for non-unit quaternions.

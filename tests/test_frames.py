@@ -285,6 +285,17 @@ def test_yaw_from_quat_is_heading_of_body_x(q: np.ndarray) -> None:
     assert angle_diff(frames.quat_enu_flu_to_yaw_enu(q), yaw_oracle) < 1e-9
 
 
+@PROPS
+@given(quats())
+def test_yaw_from_a_float_tuple_is_the_array_path_bit_for_bit(q: np.ndarray) -> None:
+    """A (w, x, y, z) tuple of Python floats (a decoded Odometry's) takes the float path:
+    the same bits as the numpy path, returned as a Python float."""
+    t = tuple(float(c) for c in q)
+    fast = frames.quat_enu_flu_to_yaw_enu(t)
+    ref = frames.quat_enu_flu_to_yaw_enu(np.array(t))
+    assert type(fast) is float and (fast == ref or (math.isnan(fast) and math.isnan(ref)))
+
+
 def test_yaw_quat_vectorised() -> None:
     yaw = np.linspace(-3.0, 3.0, 7).reshape(7, 1)
     q = frames.yaw_enu_to_quat_enu_flu(yaw)
