@@ -68,6 +68,8 @@ ground truth kept off the wire too (serve ``--truth-to record``), the loop over 
 2.8 % faster (8 interleaved pairs, tools/bench/bench_loop.py's circle)."""
 # MAV_DATA_STREAM ids (ArduPilot's groups)
 STREAM_RAW_SENSORS, STREAM_EXTENDED_STATUS, STREAM_POSITION, STREAM_EXTRA1 = 1, 2, 6, 10
+GPI_INTERVAL_US = 1e6
+"""GLOBAL_POSITION_INT's interval [µs] (:func:`stream_requests`)."""
 STREAM_REQUEST_PERIOD_S = 5.0
 """Stream requests are repeated this often until the telemetry flows (a lost request, or an
 autopilot that rebooted)."""
@@ -144,6 +146,11 @@ def stream_requests(autopilot: modes.AutopilotName, rate_hz: float, *,
         (CMD_SET_MESSAGE_INTERVAL, (float(mid), interval, 0.0, 0.0, 0.0, 0.0, 0.0))
         for mid, interval in ((MSG_ATTITUDE, us), (MSG_LOCAL_POSITION_NED, us),
                               (MSG_ATTITUDE_TARGET, us), (MSG_EXTENDED_SYS_STATE, 2e5))]
+    # GLOBAL_POSITION_INT gives home's AMSL altitude (PX4's NAV_TAKEOFF target) and nothing
+    # the control loop reads: 1 Hz, not the 50 Hz of PX4's onboard link / ArduPilot's
+    # POSITION group (one frame fewer of every tick's control burst)
+    cmds.append((CMD_SET_MESSAGE_INTERVAL, (float(MSG_GLOBAL_POSITION_INT), GPI_INTERVAL_US,
+                                            0.0, 0.0, 0.0, 0.0, 0.0)))
     if autopilot == "px4" and quiet_unused:
         cmds += [(CMD_SET_MESSAGE_INTERVAL, (float(mid), -1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
                  for mid in PX4_UNUSED_STREAMS]

@@ -653,8 +653,10 @@ class MavlinkAutopilot:
     def _to_enu(self, pt: setpoints.PositionTarget, vs: VehicleView) -> ExternalTarget:
         """Resolve the frame (§2.3 PX4, §3.3 ArduPilot) to absolute ENU axes."""
         fr = pt.frame
-        yaw_ned = float(frames.yaw_enu_to_ned(vs.yaw_rad))
-        pos_ned_now = frames.enu_to_ned(vs.pos_m - self.home_enu_m)
+        body = fr in (setpoints.MavFrame.BODY_NED, setpoints.MavFrame.BODY_OFFSET_NED)
+        # the vehicle's yaw and position only for the frames that need them (a LOCAL_NED
+        # target -- the companion's, every tick -- needs neither)
+        yaw_ned = float(frames.yaw_enu_to_ned(vs.yaw_rad)) if body else 0.0
 
         def rot(v: tuple[float | None, ...]) -> tuple[float | None, ...]:
             if all(c is None for c in v):
@@ -668,12 +670,12 @@ class MavlinkAutopilot:
         vel: tuple[float | None, ...] = pt.vel_ned_m_s
         acc: tuple[float | None, ...] = pt.acc_ned_m_s2
         yaw, yaw_rate = pt.yaw_rad, pt.yaw_rate_rad_s
-        body = fr in (setpoints.MavFrame.BODY_NED, setpoints.MavFrame.BODY_OFFSET_NED)
         if body:
             vel, acc = rot(vel), rot(acc)
         if fr == setpoints.MavFrame.BODY_OFFSET_NED:
             pos = rot(pos)
         if fr in (setpoints.MavFrame.LOCAL_OFFSET_NED, setpoints.MavFrame.BODY_OFFSET_NED):
+            pos_ned_now = frames.enu_to_ned(vs.pos_m - self.home_enu_m)
             pos = tuple(None if p is None else p + float(pos_ned_now[i])
                         for i, p in enumerate(pos))
         if body and self.personality == "ardupilot" and yaw is not None:

@@ -479,14 +479,15 @@ def test_intent_commands_per_autopilot():
     assert takeoff_steps("ardupilot")[0] is sv.Intent.CONTROL_MODE
     msgs, cmds = stream_requests("ardupilot", 50.0)
     assert {m.req_stream_id for m in msgs} == {1, 2, 6, 10} and all(m.start_stop for m in msgs)
-    assert {c[1][0] for c in cmds} == {30.0, 32.0, 83.0, 245.0}
+    assert {c[1][0]: c[1][1] for c in cmds} == {30.0: 2e4, 32.0: 2e4, 83.0: 2e4, 245.0: 2e5,
+                                                33.0: 1e6}   # GPI: home altitude, 1 Hz
     msgs, cmds = stream_requests("px4", 50.0)
     assert msgs == []
     rates = {c[1][0]: c[1][1] for c in cmds}
-    assert rates == {30.0: 2e4, 32.0: 2e4, 83.0: 2e4, 245.0: 2e5,   # read: ours
+    assert rates == {30.0: 2e4, 32.0: 2e4, 83.0: 2e4, 245.0: 2e5, 33.0: 1e6,   # read: ours
                      31.0: -1.0, 331.0: -1.0, 74.0: -1.0, 85.0: -1.0}   # PX4's, unread: off
     kept = {c[1][0] for c in stream_requests("px4", 50.0, quiet_unused=False)[1]}
-    assert kept == {30.0, 32.0, 83.0, 245.0}
+    assert kept == {30.0, 32.0, 83.0, 245.0, 33.0}
 
 
 def test_urls():
