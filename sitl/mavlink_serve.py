@@ -56,9 +56,14 @@ from sitl.mavlink_autopilot import MavlinkAutopilot, TruthSample
 log = logging.getLogger("sitl.mavlink")
 
 MAX_UDP_PEERS = 8
-LOCKSTEP_REPLY_WAIT_S = 0.02
+LOCKSTEP_REPLY_WAIT_S = 0.1
 """Lockstep: the longest wall-clock wait for a tick's outstanding Zenoh replies [s] (they
-take 0.1–1 ms on loopback; a dead peer costs this once per poll)."""
+take 0.1–1 ms on loopback; a dead peer costs this once per poll). A wait that runs out lets
+the tick go on without them, and the run then differs (a poll unanswered at its tick moves a
+handover). 20 ms, as until 2026-12-15, ran out under a CPU hog on the 2-core machine (3 of
+~1100 waits in one of two circle runs, RMS 0.157 m instead of 0.1259 m); 100 ms ran out in
+none of four such runs (each 0.1259 m). Lockstep disengages after ``lockstep_timeout_s``
+without a MAVLink answer, so a peer that has gone pays it at most a few times."""
 MAX_TCP_BACKLOG_BYTES = 1 << 20
 LOCKSTEP_SPIN_S = 0.003
 """Lockstep: how long to poll for the client's answer without blocking before sleeping in
