@@ -46,6 +46,7 @@ PHASES: dict[str, tuple[tuple[str, str, str], ...]] = {
         ("sitl.mavlink_serve", "Server", "_observe"),
         ("sitl.mavlink_autopilot", "MavlinkAutopilot", "tick_control"),
         ("sitl.mavlink_autopilot", "MavlinkAutopilot", "tick_rest"),
+        ("sitl.mavlink_autopilot", "MavlinkAutopilot", "prepare_control"),
         ("sitl.mavlink_autopilot", "MavlinkAutopilot", "receive"),
         ("sitl.rover_node", "RoverNode", "tick"),
         ("sitl.rover_node", "RoverNode", "flush"),
