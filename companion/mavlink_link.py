@@ -355,8 +355,14 @@ class MavlinkLink:
         raw = self.codec.encode(msg)
         if self.signing is not None:
             raw = self.signing.sign(raw)
-        if self._tlog is not None:
-            self._tlog.write_frame(int(time.time() * 1e6), raw)
+        t_us = int(time.time() * 1e6)
+        try:
+            self._put_on_wire(raw)
+        finally:   # recorded once it is out (the peer waits for it, not for the record)
+            if self._tlog is not None:
+                self._tlog.write_frame(t_us, raw)
+
+    def _put_on_wire(self, raw: bytes) -> None:
         if self._memory is not None:
             self._memory.append(raw)
             self.tx += 1
