@@ -346,7 +346,7 @@ def quat_enu_flu_to_yaw_enu(q_enu_flu_wxyz: ArrayLike) -> float | FloatArray:
         [-π, π): the direction of the body x axis projected on the horizontal plane.
         A Python float for a single quaternion.
     """
-    if type(q_enu_flu_wxyz) is tuple and len(q_enu_flu_wxyz) == 4 \
+    if isinstance(q_enu_flu_wxyz, tuple) and len(q_enu_flu_wxyz) == 4 \
             and all(type(c) is float for c in q_enu_flu_wxyz):
         # one quaternion of Python floats (a decoded Odometry's): the same operations on
         # floats, numpy's arctan2 (libm's differs in the last bit), ~5x faster than the
