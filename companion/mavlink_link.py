@@ -70,6 +70,15 @@ ground truth kept off the wire too (serve ``--truth-to record``), the loop over 
 STREAM_RAW_SENSORS, STREAM_EXTENDED_STATUS, STREAM_POSITION, STREAM_EXTRA1 = 1, 2, 6, 10
 GPI_INTERVAL_US = 1e6
 """GLOBAL_POSITION_INT's interval [µs] (:func:`stream_requests`)."""
+IMU_IDLE_INTERVAL_US = 2e5
+"""HIGHRES_IMU's interval [µs] while ATTITUDE_TARGET brings the thrust: the IMU's body-z
+specific force is only the thrust's fallback (``companion.runtime``), so 5 Hz keeps it at hand
+instead of PX4's 50 Hz -- one frame fewer in every tick's control burst (8 interleaved pairs
+of the circle over sockets: mean ratio 1.073, 5 of 8 faster). Once the thrust has been missing
+for :data:`IMU_FALLBACK_AFTER_S`, the link asks for it at the control rate, for good."""
+IMU_FALLBACK_AFTER_S = 0.25
+"""No ATTITUDE_TARGET thrust for this long [s] while the telemetry flows: HIGHRES_IMU at the
+control rate (before the runtime stops holding the last thrust, THRUST_MAX_AGE_S = 0.5 s)."""
 STREAM_REQUEST_PERIOD_S = 5.0
 """Stream requests are repeated this often until the telemetry flows (a lost request, or an
 autopilot that rebooted)."""
@@ -137,10 +146,13 @@ Commands = list[tuple[int, tuple[float, ...]]]
 
 
 def stream_requests(autopilot: modes.AutopilotName, rate_hz: float, *,
-                    target_system: int = 1, quiet_unused: bool = True
+                    target_system: int = 1, quiet_unused: bool = True,
+                    imu_interval_us: float = IMU_IDLE_INTERVAL_US
                     ) -> tuple[list[Any], Commands]:
     """(messages, commands) asking for the telemetry the companion needs at ``rate_hz``;
-    ``quiet_unused``: and, from PX4, for none of :data:`PX4_UNUSED_STREAMS`."""
+    ``quiet_unused``: and, from PX4, for none of :data:`PX4_UNUSED_STREAMS`;
+    ``imu_interval_us``: HIGHRES_IMU's (:data:`IMU_IDLE_INTERVAL_US` while the thrust
+    comes from ATTITUDE_TARGET)."""
     us = 1e6 / rate_hz
     cmds: Commands = [
         (CMD_SET_MESSAGE_INTERVAL, (float(mid), interval, 0.0, 0.0, 0.0, 0.0, 0.0))
@@ -150,6 +162,8 @@ def stream_requests(autopilot: modes.AutopilotName, rate_hz: float, *,
     # the control loop reads: 1 Hz, not the 50 Hz of PX4's onboard link / ArduPilot's
     # POSITION group (one frame fewer of every tick's control burst)
     cmds.append((CMD_SET_MESSAGE_INTERVAL, (float(MSG_GLOBAL_POSITION_INT), GPI_INTERVAL_US,
+                                            0.0, 0.0, 0.0, 0.0, 0.0)))
+    cmds.append((CMD_SET_MESSAGE_INTERVAL, (float(MSG_HIGHRES_IMU), float(imu_interval_us),
                                             0.0, 0.0, 0.0, 0.0, 0.0)))
     if autopilot == "px4" and quiet_unused:
         cmds += [(CMD_SET_MESSAGE_INTERVAL, (float(mid), -1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
@@ -174,6 +188,9 @@ class MavlinkLink:
         self.url = url
         self.quiet_unused_streams = quiet_unused_streams
         """Ask PX4 to stop :data:`PX4_UNUSED_STREAMS` (:func:`stream_requests`)."""
+        self.imu_full = False
+        """HIGHRES_IMU asked at the control rate: the thrust went missing
+        (:data:`IMU_FALLBACK_AFTER_S`); until then at :data:`IMU_IDLE_INTERVAL_US`."""
         self.signing = signing
         """MAVLink 2 signing (None: off): outgoing frames signed, incoming checked."""
         self.codec = Codec(sysid, compid, decode_only=frozenset(
@@ -411,7 +428,9 @@ class MavlinkLink:
                 and now - self._last_streams_s >= STREAM_REQUEST_PERIOD_S):
             self._last_streams_s = now
             msgs, cmds = stream_requests(ap, self.rate_hz, target_system=self.target_system,
-                                         quiet_unused=self.quiet_unused_streams)
+                                         quiet_unused=self.quiet_unused_streams,
+                                         imu_interval_us=(1e6 / self.rate_hz if self.imu_full
+                                                          else IMU_IDLE_INTERVAL_US))
             for m in msgs:
                 self._send(m)
             # every interval request, each its own command (the sender queues same-id
@@ -422,6 +441,17 @@ class MavlinkLink:
                     self.commands.submit(cid, params, now)
             log.info("MAVLink %s: %s detected; requesting telemetry at %g Hz", self.url, ap,
                      self.rate_hz)
+        c = self.cache
+        if (not self.imu_full and ap is not None and self._streams_for == ap
+                and c.telemetry_age(now) <= 0.5 and c.age(c.thrust, now) > IMU_FALLBACK_AFTER_S
+                and self.commands.pending(CMD_SET_MESSAGE_INTERVAL) == 0):
+            self.imu_full = True
+            log.info("MAVLink %s: no ATTITUDE_TARGET thrust for %.2f s: asking HIGHRES_IMU at "
+                     "%g Hz (the thrust's fallback)", self.url, c.age(c.thrust, now),
+                     self.rate_hz)
+            self.commands.submit(CMD_SET_MESSAGE_INTERVAL,
+                                 (float(MSG_HIGHRES_IMU), 1e6 / self.rate_hz, 0.0, 0.0, 0.0, 0.0,
+                                  0.0), now)
         for m in self.commands.messages_to_send(now):
             self._send(m)
         while (o := self.commands.next_outcome()) is not None:

@@ -480,14 +480,63 @@ def test_intent_commands_per_autopilot():
     msgs, cmds = stream_requests("ardupilot", 50.0)
     assert {m.req_stream_id for m in msgs} == {1, 2, 6, 10} and all(m.start_stop for m in msgs)
     assert {c[1][0]: c[1][1] for c in cmds} == {30.0: 2e4, 32.0: 2e4, 83.0: 2e4, 245.0: 2e5,
-                                                33.0: 1e6}   # GPI: home altitude, 1 Hz
+                                                33.0: 1e6,    # GPI: home altitude, 1 Hz
+                                                105.0: 2e5}   # the thrust's fallback, 5 Hz
     msgs, cmds = stream_requests("px4", 50.0)
     assert msgs == []
     rates = {c[1][0]: c[1][1] for c in cmds}
-    assert rates == {30.0: 2e4, 32.0: 2e4, 83.0: 2e4, 245.0: 2e5, 33.0: 1e6,   # read: ours
+    assert rates == {30.0: 2e4, 32.0: 2e4, 83.0: 2e4, 245.0: 2e5, 33.0: 1e6, 105.0: 2e5,
                      31.0: -1.0, 331.0: -1.0, 74.0: -1.0, 85.0: -1.0}   # PX4's, unread: off
     kept = {c[1][0] for c in stream_requests("px4", 50.0, quiet_unused=False)[1]}
-    assert kept == {30.0, 32.0, 83.0, 245.0, 33.0}
+    assert kept == {30.0, 32.0, 83.0, 245.0, 33.0, 105.0}
+    full = {c[1][0]: c[1][1] for c in stream_requests("px4", 50.0, imu_interval_us=2e4)[1]}
+    assert full[105.0] == 2e4
+
+
+def test_highres_imu_asked_at_the_control_rate_once_the_thrust_goes_missing(monkeypatch):
+    """HIGHRES_IMU comes at 5 Hz while ATTITUDE_TARGET brings the thrust; 0.25 s without a
+    thrust while the telemetry flows, the link asks for it at the control rate (one
+    SET_MESSAGE_INTERVAL, once), and its stream requests ask that rate from then on."""
+    from companion.mavlink_link import MavlinkLink
+    from protocols.mavlink.codec import Codec
+    ap = Codec(1, 1)
+    m = ap.mav
+    link = MavlinkLink(parse_url("udpout:127.0.0.1:14540"), rate_hz=50.0)
+    out = link.open_memory()
+
+    def telemetry(t, thrust=True):
+        frames = [m.heartbeat_encode(2, 12, 157, 393216, 4, 3),
+                  m.attitude_encode(int(t * 1000), 0, 0, 0, 0, 0, 0),
+                  m.local_position_ned_encode(int(t * 1000), 0, 0, -3, 0, 0, 0)]
+        if thrust:
+            frames.append(m.attitude_target_encode(int(t * 1000), 7, [1, 0, 0, 0], 0, 0, 0,
+                                                    0.4))
+        for f in frames:
+            link.receive_bytes(ap.encode(f), t)
+
+    def imu_requests():
+        return [msg for msg in (Codec().receive_bytes(raw) for raw in out)
+                for msg in msg if msg.get_type() == "COMMAND_LONG" and msg.command == 511
+                and msg.param1 == 105]
+
+    telemetry(0.0)
+    link._streams_for, link._last_streams_s = "px4", 0.0   # the stream round accepted
+    for k in range(1, 40):   # 0.78 s: the thrust stops at 0.2 s
+        t = k * 0.02
+        telemetry(t, thrust=t <= 0.2)
+        link.service(t)
+    reqs = imu_requests()
+    assert len(reqs) == 1 and reqs[0].param2 == 2e4 and link.imu_full
+    link.service(0.9)
+    assert len(imu_requests()) == 1                          # once
+    from companion import mavlink_link
+    asked = []
+    real = mavlink_link.stream_requests
+    monkeypatch.setattr(mavlink_link, "stream_requests",
+                        lambda *a, **k: asked.append(k["imu_interval_us"]) or real(*a, **k))
+    link._streams_for = None                                 # telemetry lost: a new round
+    link.service(10.0)
+    assert asked == [2e4]
 
 
 def test_urls():
