@@ -69,7 +69,10 @@ ground truth kept off the wire too (serve ``--truth-to record``), the loop over 
 # MAV_DATA_STREAM ids (ArduPilot's groups)
 STREAM_RAW_SENSORS, STREAM_EXTENDED_STATUS, STREAM_POSITION, STREAM_EXTRA1 = 1, 2, 6, 10
 GPI_INTERVAL_US = 1e6
-"""GLOBAL_POSITION_INT's interval [µs] (:func:`stream_requests`)."""
+"""GLOBAL_POSITION_INT's interval [µs] (:func:`stream_requests`): it gives home's AMSL
+altitude (PX4's NAV_TAKEOFF target) and nothing the control loop reads, so 1 Hz, not the
+50 Hz of PX4's onboard link / ArduPilot's POSITION group (one frame fewer in every tick's
+control burst)."""
 IMU_IDLE_INTERVAL_US = 2e5
 """HIGHRES_IMU's interval [µs] while ATTITUDE_TARGET brings the thrust: the IMU's body-z
 specific force is only the thrust's fallback (``companion.runtime``), so 5 Hz keeps it at hand
@@ -145,6 +148,12 @@ def default_hold_mode(autopilot: modes.AutopilotName) -> str:
 Commands = list[tuple[int, tuple[float, ...]]]
 
 
+def _interval(msgid: int, interval_us: float) -> tuple[int, tuple[float, ...]]:
+    """SET_MESSAGE_INTERVAL for ``msgid`` every ``interval_us`` [µs] (-1: off)."""
+    return (CMD_SET_MESSAGE_INTERVAL, (float(msgid), float(interval_us), 0.0, 0.0, 0.0, 0.0,
+                                       0.0))
+
+
 def stream_requests(autopilot: modes.AutopilotName, rate_hz: float, *,
                     target_system: int = 1, quiet_unused: bool = True,
                     imu_interval_us: float = IMU_IDLE_INTERVAL_US
@@ -155,19 +164,13 @@ def stream_requests(autopilot: modes.AutopilotName, rate_hz: float, *,
     comes from ATTITUDE_TARGET)."""
     us = 1e6 / rate_hz
     cmds: Commands = [
-        (CMD_SET_MESSAGE_INTERVAL, (float(mid), interval, 0.0, 0.0, 0.0, 0.0, 0.0))
+        _interval(mid, interval)
         for mid, interval in ((MSG_ATTITUDE, us), (MSG_LOCAL_POSITION_NED, us),
                               (MSG_ATTITUDE_TARGET, us), (MSG_EXTENDED_SYS_STATE, 2e5))]
-    # GLOBAL_POSITION_INT gives home's AMSL altitude (PX4's NAV_TAKEOFF target) and nothing
-    # the control loop reads: 1 Hz, not the 50 Hz of PX4's onboard link / ArduPilot's
-    # POSITION group (one frame fewer of every tick's control burst)
-    cmds.append((CMD_SET_MESSAGE_INTERVAL, (float(MSG_GLOBAL_POSITION_INT), GPI_INTERVAL_US,
-                                            0.0, 0.0, 0.0, 0.0, 0.0)))
-    cmds.append((CMD_SET_MESSAGE_INTERVAL, (float(MSG_HIGHRES_IMU), float(imu_interval_us),
-                                            0.0, 0.0, 0.0, 0.0, 0.0)))
+    cmds += [_interval(MSG_GLOBAL_POSITION_INT, GPI_INTERVAL_US),
+             _interval(MSG_HIGHRES_IMU, imu_interval_us)]
     if autopilot == "px4" and quiet_unused:
-        cmds += [(CMD_SET_MESSAGE_INTERVAL, (float(mid), -1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
-                 for mid in PX4_UNUSED_STREAMS]
+        cmds += [_interval(mid, -1.0) for mid in PX4_UNUSED_STREAMS]
     msgs: list[Any] = []
     if autopilot == "ardupilot":
         hz = max(1, round(rate_hz))
@@ -429,8 +432,7 @@ class MavlinkLink:
             self._last_streams_s = now
             msgs, cmds = stream_requests(ap, self.rate_hz, target_system=self.target_system,
                                          quiet_unused=self.quiet_unused_streams,
-                                         imu_interval_us=(1e6 / self.rate_hz if self.imu_full
-                                                          else IMU_IDLE_INTERVAL_US))
+                                         imu_interval_us=self._imu_interval_us)
             for m in msgs:
                 self._send(m)
             # every interval request, each its own command (the sender queues same-id
@@ -449,13 +451,16 @@ class MavlinkLink:
             log.info("MAVLink %s: no ATTITUDE_TARGET thrust for %.2f s: asking HIGHRES_IMU at "
                      "%g Hz (the thrust's fallback)", self.url, c.age(c.thrust, now),
                      self.rate_hz)
-            self.commands.submit(CMD_SET_MESSAGE_INTERVAL,
-                                 (float(MSG_HIGHRES_IMU), 1e6 / self.rate_hz, 0.0, 0.0, 0.0, 0.0,
-                                  0.0), now)
+            self.commands.submit(*_interval(MSG_HIGHRES_IMU, self._imu_interval_us), now)
         for m in self.commands.messages_to_send(now):
             self._send(m)
         while (o := self.commands.next_outcome()) is not None:
             self._collect(o)
+
+    @property
+    def _imu_interval_us(self) -> float:
+        """HIGHRES_IMU's interval [µs] to ask for (see :attr:`imu_full`)."""
+        return 1e6 / self.rate_hz if self.imu_full else IMU_IDLE_INTERVAL_US
 
     def request(self, intent: Intent, now: float, *, takeoff_alt_m: float | None = None) -> None:
         """Issue a supervisor intent; its outcome comes back through :meth:`outcomes`."""

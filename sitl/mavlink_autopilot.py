@@ -398,8 +398,8 @@ class MavlinkAutopilot:
         self._last_text: dict[str, float] = {}
         self._ping_seq = 0
         self._rest_carry: list[Any] = []
-        self._truth_off_wire = []
         """What :meth:`tick_control` built that is not control, for :meth:`tick_rest`."""
+        self._truth_off_wire = []
         self._builders: dict[str, Callable[[Snapshot], list[Any]]] = {
             "HEARTBEAT": lambda s: [self.heartbeat()],
             "ATTITUDE": self._attitude, "ATTITUDE_QUATERNION": self._attitude_quaternion,
@@ -451,6 +451,14 @@ class MavlinkAutopilot:
 
     _prepared: tuple[float, dict[str, list[Any]], dict[str, float]] | None = None
 
+    def _take_prepared(self, now: float) -> dict[str, list[Any]] | None:
+        """:meth:`prepare_control`'s messages by stream if they were built for ``now`` (then
+        they are the tick's), else None (and any built for another time are dropped)."""
+        if self._prepared is not None and self._prepared[0] != now:
+            self._drop_prepared()
+        prepared, self._prepared = self._prepared, None
+        return None if prepared is None else prepared[1]
+
     def _drop_prepared(self) -> None:
         """Forget :meth:`prepare_control`'s messages; their streams become due again."""
         if self._prepared is not None:
@@ -486,12 +494,7 @@ class MavlinkAutopilot:
         out: list[Any] = [self.statustext(sev, text) for sev, text in res.notices]
         for _sev, text in res.notices:
             log.info("t=%.2f %s", now, text)
-        prepared = self._prepared
-        if prepared is not None and prepared[0] != now:
-            self._drop_prepared()
-            prepared = None
-        self._prepared = None
-        out += self._due(now, control=True, prepared=None if prepared is None else prepared[1])
+        out += self._due(now, control=True, prepared=self._take_prepared(now))
         # the lockstep contract: the control part ends with the tick's ATTITUDE, so a client
         # that answers on a new ATTITUDE time_boot_ms has every control message of the tick
         # already (UDP on loopback and TCP keep the order)

@@ -385,11 +385,15 @@ class Server:
         for raw in raws:
             for link in self.links:
                 link.send(raw)
+        self._write_record(raws)
+        self.stats.tx += len(raws)
+
+    def _write_record(self, raws: Sequence[bytes]) -> None:
+        """Append frames to the recording (``record``), stamped now, if there is one."""
         if self._record is not None:
             t_us = int(time.time() * 1e6)
             for raw in raws:
                 self._record.write_frame(t_us, raw)
-        self.stats.tx += len(raws)
 
     def _poll(self, timeout: float, *, spin_s: float = 0.0) -> None:
         """Handle what every endpoint has; wait up to ``timeout`` [s] for something, polling
@@ -441,11 +445,7 @@ class Server:
             self._await(self._answered_first)
         self._send(control)
         self._send(self.ap.tick_rest(self.t_s))
-        off_wire = self.ap.take_truth_off_wire()
-        if off_wire and self._record is not None:
-            t_us = int(time.time() * 1e6)
-            for msg in off_wire:
-                self._record.write_frame(t_us, self._record_codec.encode(msg))
+        self._write_record([self._record_codec.encode(m) for m in self.ap.take_truth_off_wire()])
         for f in self._late_tickers:
             f(self.t_s)
 

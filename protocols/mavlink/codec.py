@@ -465,14 +465,19 @@ class Codec:
         which needs a file; we advance it here (mod 256). Values that do not fit their
         wire type raise :class:`LocalProtocolError`.
         """
+        raw = self._pack(msg)
+        self._mav.seq = (self._mav.seq + 1) % 256
+        self.stats.sent += 1
+        return raw
+
+    def _pack(self, msg: Any) -> bytes:
+        """pymavlink's ``pack()`` at the current seq; a value that does not fit its wire type
+        raises :class:`LocalProtocolError`."""
         try:
-            raw = msg.pack(self._mav)
+            return bytes(msg.pack(self._mav))
         except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
             name = msg.get_type() if hasattr(msg, "get_type") else type(msg).__name__
             raise LocalProtocolError(f"cannot encode {name}: {exc}") from exc
-        self._mav.seq = (self._mav.seq + 1) % 256
-        self.stats.sent += 1
-        return bytes(raw)
 
     def encode_unsequenced(self, msg: Any) -> bytes:
         """:meth:`encode`'s frame packed ahead of its turn on the wire: with seq 0, the
@@ -482,13 +487,9 @@ class Codec:
         saved = self._mav.seq
         self._mav.seq = 0
         try:
-            raw = msg.pack(self._mav)
-        except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
-            name = msg.get_type() if hasattr(msg, "get_type") else type(msg).__name__
-            raise LocalProtocolError(f"cannot encode {name}: {exc}") from exc
+            return self._pack(msg)
         finally:
             self._mav.seq = saved
-        return bytes(raw)
 
     def sequence(self, raw: bytes) -> bytes:
         """An unsigned MAVLink 2 frame of :meth:`encode_unsequenced` with the next sequence
