@@ -335,13 +335,15 @@ class MavlinkAutopilot:
     streams. False (serve ``--truth-to record``): build it at its rate all the same, for
     :meth:`take_truth_off_wire` -- the serve loop writes it to its recording only."""
 
-    def take_truth_off_wire(self) -> list[Any]:
-        """The ground-truth messages built since the last call and not sent (see
-        :attr:`truth_on_wire`)."""
+    def take_truth_off_wire(self) -> list[tuple[Any, bytes]]:
+        """The ground-truth messages due since the last call and not sent (see
+        :attr:`truth_on_wire`), each as its pymavlink class and packed payload
+        (``Codec.encode_payload`` frames them): the recording needs only the bytes, and
+        building the four pymavlink objects a tick cost the serve loop ~4x as much."""
         out, self._truth_off_wire = self._truth_off_wire, []
         return out
 
-    _truth_off_wire: list[Any]
+    _truth_off_wire: list[tuple[Any, bytes]]
 
     telemetry_faults: Any = None
     """A :class:`sitl.faults.TelemetryFaults` (serve's ``--fault sensor@…``): applied to each
@@ -521,7 +523,8 @@ class MavlinkAutopilot:
             if prepared is not None and name in prepared:
                 out.extend(prepared[name])
             elif name == "TRUTH" and not self.truth_on_wire:
-                self._truth_off_wire.extend(self._due_one(now, name))
+                if self._due_now(now, name):
+                    self._truth_off_wire.extend(self._truth_payloads())
             else:
                 out.extend(self._due_one(now, name))
         return out
@@ -530,18 +533,24 @@ class MavlinkAutopilot:
         """Stream ``name``'s messages if it is due at ``now`` (then its next time is set),
         sensor faults applied; else none."""
         assert self._snap is not None
-        hz = self.streams_hz[name]
-        if hz <= 0:
-            return []
-        period = 1.0 / hz
-        due = self._next_due.get(name, now)
-        if now + 1e-9 < due:
+        if not self._due_now(now, name):
             return []
         msgs = self._builders[name](self._snap)
-        self._next_due[name] = due + period if due + period > now else now + period
         if self.telemetry_faults is not None:   # sensor faults on the wire (sitl/faults.py)
             msgs = self.telemetry_faults.apply(now, msgs)
         return msgs
+
+    def _due_now(self, now: float, name: str) -> bool:
+        """Whether stream ``name`` is due at ``now``; if it is, its next time is set."""
+        hz = self.streams_hz[name]
+        if hz <= 0:
+            return False
+        due = self._next_due.get(name, now)
+        if now + 1e-9 < due:
+            return False
+        period = 1.0 / hz
+        self._next_due[name] = due + period if due + period > now else now + period
+        return True
 
     # -- receiving ----------------------------------------------------------------------
 
@@ -1064,21 +1073,48 @@ class MavlinkAutopilot:
         cells = [4050] * 4 + [65535] * 6
         return [self._mav.battery_status_encode(0, 1, 1, 2500, cells, 500, -1, -1, 95)]
 
-    def _truth_msgs(self, s: Snapshot) -> list[Any]:
+    def _truth_values(self) -> tuple[int, int, tuple[float, float, float],
+                                     tuple[float, float, float], float, float] | None:
+        """The ground truth's fields, NED: (time_usec, time_boot_ms, tether force on the quad
+        [N], rover (north, east [m] from home, heading [rad]), tether length [m], tension
+        [N]); None before the first sample. One source for :meth:`_truth_msgs` (the wire)
+        and :meth:`_truth_payloads` (the recording alone)."""
         t = self._truth
         if t is None:
+            return None
+        fe = t.tether_force_on_quad_n
+        f = frames.enu_to_ned_xyz((float(fe[0]), float(fe[1]), float(fe[2])))
+        home = self.home_enu_m
+        rx, ry, ryaw = (float(v) for v in t.rover_pose[:3])
+        rn = frames.enu_to_ned_xyz((rx - float(home[0]), ry - float(home[1]),
+                                    0.0 - float(home[2])))
+        return (self._t_us(), self.time_boot_ms, f,
+                (rn[0], rn[1], frames.yaw_enu_to_ned(ryaw)), float(t.tether_length_m),
+                float(np.linalg.norm(np.array(f))))
+
+    def _truth_msgs(self, s: Snapshot) -> list[Any]:
+        v = self._truth_values()
+        if v is None:
             return []
-        f = frames.enu_to_ned(t.tether_force_on_quad_n)
-        rn = frames.enu_to_ned(np.array([t.rover_pose[0], t.rover_pose[1], 0.0])
-                               - self.home_enu_m)
-        ryaw = float(frames.yaw_enu_to_ned(float(t.rover_pose[2])))
-        tus = self._t_us()
-        return [self._mav.debug_vect_encode(b"TETHER_F", tus, f[0], f[1], f[2]),
-                self._mav.debug_vect_encode(b"ROVER", tus, rn[0], rn[1], ryaw),
-                self._mav.named_value_float_encode(self.time_boot_ms, b"TETHER_L",
-                                                   t.tether_length_m),
-                self._mav.named_value_float_encode(self.time_boot_ms, b"TETHER_T",
-                                                   float(np.linalg.norm(f)))]
+        tus, tms, f, r, length, tension = v
+        return [self._mav.debug_vect_encode(b"TETHER_F", tus, *f),
+                self._mav.debug_vect_encode(b"ROVER", tus, *r),
+                self._mav.named_value_float_encode(tms, b"TETHER_L", length),
+                self._mav.named_value_float_encode(tms, b"TETHER_T", tension)]
+
+    def _truth_payloads(self) -> list[tuple[Any, bytes]]:
+        """:meth:`_truth_msgs` as (class, packed payload): the same struct, the same
+        arguments in the same order as the classes' own ``pack``, so the same bytes
+        (tests/test_sitl_mavlink_autopilot.py)."""
+        v = self._truth_values()
+        if v is None:
+            return []
+        tus, tms, f, r, length, tension = v
+        dv, nv = mavlink.MAVLink_debug_vect_message, mavlink.MAVLink_named_value_float_message
+        return [(dv, dv.unpacker.pack(tus, *f, b"TETHER_F")),
+                (dv, dv.unpacker.pack(tus, *r, b"ROVER")),
+                (nv, nv.unpacker.pack(tms, length, b"TETHER_L")),
+                (nv, nv.unpacker.pack(tms, tension, b"TETHER_T"))]
 
 
 def _param_name(param_id: Any) -> str:

@@ -445,7 +445,8 @@ class Server:
             self._await(self._answered_first)
         self._send(control)
         self._send(self.ap.tick_rest(self.t_s))
-        self._write_record([self._record_codec.encode(m) for m in self.ap.take_truth_off_wire()])
+        self._write_record([self._record_codec.encode_payload(cls, payload)
+                            for cls, payload in self.ap.take_truth_off_wire()])
         for f in self._late_tickers:
             f(self.t_s)
 

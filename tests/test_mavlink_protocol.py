@@ -109,6 +109,45 @@ def test_sequence_refuses_what_encode_unsequenced_does_not_give():
     assert c.seq == 0
 
 
+def _full_payload(msg) -> bytes:
+    """The payload a message's own ``pack`` gives before MAVLink 2 trims its trailing zeros
+    (the trimmed one, padded back to the struct's size)."""
+    msg.pack(mav.MAVLink(None, 0, 0))
+    return bytes(msg._payload) + bytes(type(msg).unpacker.size - len(msg._payload))
+
+
+_F32 = st.floats(width=32, allow_nan=True, allow_infinity=True)
+
+
+@given(st.lists(st.integers(0, 4), min_size=1, max_size=20), st.integers(0, 255),
+       _F32, _F32, _F32, st.integers(0, 2**64 - 1), st.binary(max_size=10))
+def test_encode_payload_is_encode_byte_for_byte(order, start_seq, x, y, z, t_us, name):
+    """encode_payload(class, packed payload) = encode(message) for every sample message and
+    a DEBUG_VECT of any values (the ground truth the SITL records off the wire), the
+    sequence advanced alike."""
+    fast, ref = Codec(1, 1), Codec(1, 1)
+    fast._mav.seq = ref._mav.seq = start_seq
+    for i in order:
+        msg = sample_messages()[i]
+        assert fast.encode_payload(type(msg), _full_payload(msg)) == \
+            ref.encode(sample_messages()[i])
+    dv = mav.MAVLink_debug_vect_message
+    assert fast.encode_payload(dv, dv.unpacker.pack(t_us, x, y, z, name)) == \
+        ref.encode(mav.MAVLink_debug_vect_message(name, t_us, x, y, z))
+    assert fast.seq == ref.seq and fast.stats.sent == ref.stats.sent
+
+
+def test_encode_payload_refuses_a_wrong_class_or_size():
+    c = Codec(1, 1)
+    dv = mav.MAVLink_debug_vect_message
+    good = dv.unpacker.pack(1, 0.0, 0.0, 0.0, b"X")
+    for cls, payload in ((dv, good[:-1]), (dv, good + b"\x00"), (object, good),
+                         (ardupilotmega.MAVLink_ahrs_message, good)):
+        with pytest.raises(LocalProtocolError):
+            c.encode_payload(cls, payload)
+    assert c.seq == 0 and c.stats.sent == 0
+
+
 def _plain_message_ids(dialect):
     """The message ids the classifier builds itself (no arrays, no strings)."""
     c = Codec(dialect=dialect)._classifier

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import struct
+from typing import Any
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.core.params import WorldParams
 from companion.core.telemetry import QuadTelemetry
 from protocols.mavlink import modes
+from protocols.mavlink.codec import Codec
 from sitl.flight_modes import TRANSITIONS, Phase
 from sitl.host import WorldHost
 from sitl.mavlink_autopilot import MavlinkAutopilot, TruthSample
@@ -408,17 +410,30 @@ def test_truth_messages():
 
 def test_truth_off_the_wire_is_built_for_the_recording():
     """``truth_on_wire = False`` (serve ``--truth-to record``): the tick's streams carry no
-    ground truth; the same four messages, at the same rate, wait in take_truth_off_wire."""
-    b = Bench("px4")
-    b.ap.truth_on_wire = False
-    b.ap.observe(b.t, tel(), TruthSample(np.array([1.0, 2.0, -3.0]), 6.5,
-                                          np.array([4.0, 5.0, 0.0])))
-    _, out = b.ap.tick(b.t)
-    assert not {m.get_type() for m in out} & {"DEBUG_VECT", "NAMED_VALUE_FLOAT"}
-    off = b.ap.take_truth_off_wire()
-    assert [m.name for m in off] == ["TETHER_F", "ROVER", "TETHER_L", "TETHER_T"]
-    assert (off[0].x, off[0].y, off[0].z) == (2.0, 1.0, 3.0)
-    assert b.ap.take_truth_off_wire() == []
+    ground truth; the same four messages, at the same rate, wait in take_truth_off_wire as
+    (class, payload), which ``Codec.encode_payload`` frames byte for byte as the messages the
+    wire would have carried."""
+    truth = TruthSample(np.array([1.0, 2.0, -3.0]), 6.5, np.array([4.0, 5.0, 0.7]))
+    on, off_b = Bench("px4", truth_rate_hz=50.0), Bench("px4", truth_rate_hz=50.0)
+    off_b.ap.truth_on_wire = False
+    wire: list[Any] = []
+    for _ in range(3):
+        for b in (on, off_b):
+            b.ap.observe(b.t, tel(), truth)
+        wire += [m for m in on.ap.tick(on.t)[1]
+                 if m.get_type() in ("DEBUG_VECT", "NAMED_VALUE_FLOAT")]
+        _, out = off_b.ap.tick(off_b.t)
+        assert not {m.get_type() for m in out} & {"DEBUG_VECT", "NAMED_VALUE_FLOAT"}
+        on.t += 0.02
+        off_b.t += 0.02
+    off = off_b.ap.take_truth_off_wire()
+    assert len(off) == len(wire) == 12   # TRUTH at 50 Hz: four messages a tick
+    a, c = Codec(1, 1), Codec(1, 1)
+    assert [c.encode_payload(cls, payload) for cls, payload in off] == \
+        [a.encode(m) for m in wire]
+    msg = a.decode_frame(c.encode_payload(*off[1])).msg
+    assert msg.name == "ROVER" and (msg.x, msg.y) == (5.0, 4.0)
+    assert off_b.ap.take_truth_off_wire() == []
 
 
 def test_param_protocol_px4_bytewise_and_refusals():

@@ -54,6 +54,10 @@ MAX_FRAME_LEN = HEADER_LEN_V2 + 255 + CRC_LEN + SIGNATURE_LEN
 MAX_BAD_RUN = 4096
 
 _MAGICS = (MAGIC_V1, MAGIC_V2)
+_HEADER_V2 = struct.Struct("<BBBBBBHB")
+"""A MAVLink 2 header after its magic byte: len, incompat and compat flags, seq, sysid,
+compid, msgid (low 16 bits, high 8)."""
+_CRC = struct.Struct("<H")
 
 
 class BadReason(enum.Enum):
@@ -478,6 +482,29 @@ class Codec:
         except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
             name = msg.get_type() if hasattr(msg, "get_type") else type(msg).__name__
             raise LocalProtocolError(f"cannot encode {name}: {exc}") from exc
+
+    def encode_payload(self, msgtype: Any, payload: bytes) -> bytes:
+        """:meth:`encode` of a message given as its class and its packed payload
+        (``msgtype.unpacker.pack(...)`` of its fields in wire order, as the class's ``pack``
+        does): the same unsigned MAVLink 2 frame, without building the pymavlink object
+        (~2 µs a frame instead of ~8). For a sender that needs only the bytes -- the SITL's
+        ground truth kept off the wire, written to the recording alone. Raises
+        :class:`LocalProtocolError` on a class the dialect does not know or a payload of
+        the wrong size."""
+        if self._classifier.dialect.mavlink_map.get(getattr(msgtype, "id", None)) is not msgtype:
+            raise LocalProtocolError(f"encode_payload(): {msgtype!r} is not a message class "
+                                     "of the dialect")
+        if len(payload) != msgtype.unpacker.size:
+            raise LocalProtocolError(f"encode_payload(): {msgtype.msgname} payload of "
+                                     f"{len(payload)} bytes, not {msgtype.unpacker.size}")
+        body = payload.rstrip(b"\x00") or payload[:1]   # MAVLink 2 trims trailing zeros
+        seq, mid = self._mav.seq, msgtype.id
+        hdr = _HEADER_V2.pack(len(body), 0, 0, seq, self._mav.srcSystem,
+                              self._mav.srcComponent, mid & 0xFFFF, mid >> 16)
+        crc = self._classifier.frame_crc(hdr + body, msgtype.crc_extra)
+        self._mav.seq = (seq + 1) % 256
+        self.stats.sent += 1
+        return b"%c%s%s%s" % (MAGIC_V2, hdr, body, _CRC.pack(crc))
 
     def encode_unsequenced(self, msg: Any) -> bytes:
         """:meth:`encode`'s frame packed ahead of its turn on the wire: with seq 0, the
