@@ -714,8 +714,15 @@ class RoverNode:
                  rover_params: RoverParams | None = None,
                  scenario: scn.Scenario | None = None,
                  record_dir: str | Path | None = None,
-                 ring_capacity: int = 64) -> None:
+                 ring_capacity: int = 64, cmd_vel_out_on_wire: bool = True) -> None:
         self.core = RoverCore(host, params, rover_params=rover_params, scenario=scenario)
+        if not cmd_vel_out_on_wire and record_dir is None:
+            raise ValueError("cmd_vel_out off the wire needs a record_dir (it would go "
+                             "nowhere)")
+        self.cmd_vel_out_on_wire = cmd_vel_out_on_wire
+        """Publish ``<cmd_vel>_out`` on Zenoh (with ``publish_cmd_vel_out``); False (serve
+        ``--cmd-vel-out record``): into the bag only -- one Zenoh put a tick less for the
+        serve loop (~25 µs), for a run whose only reader of it is the recording."""
         self._link = link
         self._ring_capacity = ring_capacity
         self._recorder = BagRecorder(record_dir) if record_dir is not None else None
@@ -889,7 +896,7 @@ class RoverNode:
             self._sub = s.declare_subscriber(
                 keys.cmd_vel, zenoh.handlers.RingChannel(self._ring_capacity))
             topic_keys = {"odom": keys.odom, "obstacle_range": keys.obstacle_range}
-            if self.params.publish_cmd_vel_out:
+            if self.params.publish_cmd_vel_out and self.cmd_vel_out_on_wire:
                 topic_keys["cmd_vel_out"] = self.params.cmd_vel_out_key
             zid = str(s.info.zid()).encode()
             for topic, key in topic_keys.items():

@@ -144,7 +144,7 @@ def _commands(plan: RunPlan, sc: scenario.Scenario,
              "--seed", str(plan.seed), "--duration", repr(end_s),
              # the metrics' true tether force, every tick, into quad.tlog only: the
              # companion never reads it, so it stays off the wire (4 frames a tick)
-             "--truth-rate", "50", "--truth-to", "record"]
+             "--truth-rate", "50", "--truth-to", "record", "--cmd-vel-out", "record"]
     for k, v in plan.world_overrides.items():
         serve += ["--param", f"{k}={v}"]
     serve += list(plan.serve_extra)

@@ -332,7 +332,7 @@ def test_record_writes_a_readable_rosbag2(tmp_path):
 
 
 @contextlib.contextmanager
-def _lockstep_node() -> Iterator[tuple[Any, Any, zenoh.Session, zenoh.Session]]:
+def _lockstep_node(**node_kw: Any) -> Iterator[tuple[Any, Any, zenoh.Session, zenoh.Session]]:
     """A RoverNode on a session the caller owns (the serve integration path, in process),
     a plain client session connected to it; (host, node, client, shared), closed after."""
     from companion import zenoh_config
@@ -347,7 +347,7 @@ def _lockstep_node() -> Iterator[tuple[Any, Any, zenoh.Session, zenoh.Session]]:
     shared = zenoh.open(conf)
     client = None
     try:
-        node = RoverNode(host, shared).open()
+        node = RoverNode(host, shared, **node_kw).open()
         client = plain_session(endpoint)
         yield host, node, client, shared
     finally:
@@ -393,6 +393,34 @@ def test_lockstep_node_on_a_shared_session_stops_exactly_on_the_deadline():
         assert node.session is None
         shared.put("still/open", b"x")   # the caller's session survives the node
         assert node.accepted >= 1 and node.rejected == {}
+
+
+@pytest.mark.timeout(30)
+def test_cmd_vel_out_kept_off_the_wire_is_recorded(tmp_path):
+    """``cmd_vel_out_on_wire=False`` (serve ``--cmd-vel-out record``): the applied command
+    goes into the bag, a tick each, and not onto Zenoh, where odometry still flows."""
+    from sitl.rover_node import RoverNode
+
+    with pytest.raises(ValueError, match="record_dir"):
+        RoverNode(None, zenoh.Config(), cmd_vel_out_on_wire=False)   # type: ignore[arg-type]
+    bag = tmp_path / "bag"
+    with _lockstep_node(record_dir=bag, cmd_vel_out_on_wire=False) as (host, node, client, _):
+        odom = Inbox(client, "odom", ODOM)
+        out = Inbox(client, "cmd_vel_out", TWIST_STAMPED)
+        n_ticks = 0
+        for k in range(400):
+            node.tick(k * TICK_S)
+            host.advance(TICK_S)
+            n_ticks += 1
+            time.sleep(0.002)
+            if odom.snapshot() and k > 50:
+                break
+        time.sleep(0.2)   # anything in flight arrives
+        assert odom.snapshot() and not out.snapshot()
+        node.close()
+    with Reader(bag) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts["/cmd_vel_out"] == n_ticks and counts["/odom"] == n_ticks
 
 
 @pytest.mark.timeout(30)

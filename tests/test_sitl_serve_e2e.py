@@ -292,6 +292,9 @@ def test_truth_to_record_keeps_the_ground_truth_off_the_wire(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "sitl", "serve", "--no-rover", "--truth-to",
                           "record"], capture_output=True, text=True, timeout=30)
     assert bad.returncode == 2 and "--truth-to record needs --record" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "sitl", "serve", "--no-rover", "--cmd-vel-out",
+                          "record"], capture_output=True, text=True, timeout=30)
+    assert bad.returncode == 2 and "--cmd-vel-out record needs" in bad.stderr
     port = free_port()
     tlog = tmp_path / "quad.tlog"
     with serve(["--realtime", "--speedup", "2", "--no-rover", "--truth-rate", "50",

@@ -102,6 +102,10 @@ def add_parser(sub: Any) -> None:
                     "epoch plus them; auto: sim in lockstep, wall in real time")
     rv.add_argument("--rover-record", metavar="DIR", default=None,
                     help="write the rover's topics as a rosbag2 (MCAP) into DIR")
+    rv.add_argument("--cmd-vel-out", choices=("wire", "record"), default="wire",
+                    help="where the rover's applied command (<cmd_vel>_out) goes: published "
+                    "on Zenoh (wire), or only into --rover-record's bag (record: the main "
+                    "job's figures read it there, the companion never does)")
     from companion import zenoh_config
     from sitl.cli.rover import DEFAULT_LISTEN
     zenoh_config.add_zenoh_arguments(rv, default_listen=DEFAULT_LISTEN)
@@ -137,6 +141,9 @@ def run(args: argparse.Namespace) -> int:
         if args.truth_to == "record" and not args.record:
             raise ValueError("--truth-to record needs --record FILE.tlog (the ground truth "
                              "would go nowhere)")
+        if args.cmd_vel_out == "record" and not (args.rover and args.rover_record):
+            raise ValueError("--cmd-vel-out record needs the rover and --rover-record DIR "
+                             "(the applied command would go nowhere)")
         wp, _ = apply_overrides(WorldParams(), cc.CoreParams(), world_over)
         n = round(args.tick / wp.physics_dt_s)
         if n < 1 or abs(n * wp.physics_dt_s - args.tick) > 1e-9:
@@ -238,7 +245,8 @@ def _rover_node(args: argparse.Namespace, host: Any, wp: Any) -> Any:
         **({"range_max_m": sc.roles.detection_range_m} if sc else {}))
     conf = zenoh_config.build_config(zenoh_config.options_from_args(args), [DEFAULT_LISTEN])
     return RoverNode(host, conf, params, rover_params=wp.rover, scenario=sc,
-                     record_dir=args.rover_record)
+                     record_dir=args.rover_record,
+                     cmd_vel_out_on_wire=args.cmd_vel_out == "wire")
 
 
 def _serve(args: argparse.Namespace, host: Any, ap: Any, endpoints: Any, record: Any,
