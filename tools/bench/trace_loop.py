@@ -86,7 +86,7 @@ def _install(child: str, events: list[Event]) -> None:
                 events.append((label, t0, clock()))
         setattr(owner, name, traced)
 
-    for mod, cls, meth in PHASES[child]:
+    for mod, cls, meth in (*PHASES[child], *_also(child)):
         owner = getattr(importlib.import_module(mod), cls, None)
         if owner is None or not hasattr(owner, meth):
             print(f"trace_loop: {mod}.{cls}.{meth} not found, not traced", file=sys.stderr)
@@ -95,6 +95,21 @@ def _install(child: str, events: list[Event]) -> None:
     if child == "companion":   # the wait for the next burst: the runtime's select
         import companion.runtime as rt
         wrap(rt, "select_spinning", "select")
+
+
+ALSO_ENV = "SKYLEASH_TRACE_ALSO"
+"""How ``--also`` reaches the children: ``child:module:Class.method`` items, comma-separated."""
+
+
+def _also(child: str) -> list[tuple[str, str, str]]:
+    import os
+    out = []
+    for item in filter(None, os.environ.get(ALSO_ENV, "").split(",")):
+        who, mod, qual = item.split(":")
+        if who == child:
+            cls, meth = qual.split(".")
+            out.append((mod, cls, meth))
+    return out
 
 
 def _child(out: Path, argv: Sequence[str]) -> None:
@@ -154,11 +169,15 @@ def report(sitl: list[Event], comp: list[Event]) -> str:
     lines = [f"{n_ticks} ticks, {n / n_ticks:.0f} µs a tick (traced)"]
     for label, events in (("SITL", sitl), ("companion", comp)):
         per: dict[str, int] = {}
+        calls: dict[str, int] = {}
         for name, a, b in events:
             if t0 <= a < t1:
                 per[name] = per.get(name, 0) + (b - a)
+                calls[name] = calls.get(name, 0) + 1
         for name, ns in sorted(per.items(), key=lambda kv: -kv[1]):
-            lines.append(f"  {label:9s} {name:34s} {ns / 1000 / n_ticks:7.1f} µs/tick")
+            lines.append(f"  {label:9s} {name:34s} {ns / 1000 / n_ticks:7.1f} µs/tick"
+                         f"  {calls[name] / n_ticks:5.2f} calls/tick"
+                         f"  {ns / 1000 / calls[name]:7.1f} µs/call")
     sw = _mask(_waiting(sitl, WAITS["sitl"], t0, t1), t0, n)
     cw = _mask(_waiting(comp, WAITS["companion"], t0, t1), t0, n)
 
@@ -182,7 +201,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="circle")
     ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
     ap.add_argument("--out", type=Path, default=Path("out/trace"))
+    ap.add_argument("--also", action="append", default=[], metavar="CHILD:MODULE:CLASS.METHOD",
+                    help="trace one more method (CHILD sitl or companion), e.g. "
+                         "sitl:sitl.rover_node:RoverNode._publish; repeatable")
     args = ap.parse_args(args_in)
+    if args.also:
+        import os
+        for item in args.also:
+            if item.count(":") != 2 or item.split(":")[0] not in PHASES \
+                    or "." not in item.split(":")[2]:
+                ap.error(f"--also wants CHILD:MODULE:CLASS.METHOD, got {item!r}")
+        os.environ[ALSO_ENV] = ",".join(args.also)
     args.out.mkdir(parents=True, exist_ok=True)
     from tools.bench import run_loop_with_children
     out = args.out.resolve()
