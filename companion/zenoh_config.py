@@ -13,7 +13,9 @@ Without a configuration file we therefore set, explicitly:
   never listens);
 - ``scouting/multicast/enabled`` = false;
 - ``transport/link/tx/lease`` = 800 ms (keep-alive every lease/4 = 200 ms), so a frozen or
-  unplugged peer is dropped, and its liveliness tokens deleted, in about one second.
+  unplugged peer is dropped, and its liveliness tokens deleted, in about one second;
+- ``transport/unicast/lowlatency`` = true with ``transport/unicast/qos/enabled`` = false
+  (:data:`DEFAULT_LOW_LATENCY`, ``--zenoh-low-latency on|off``).
 
 With ``--zenoh-config FILE.json5`` the file is the base and *none* of those defaults is
 applied: a deployment file says what it means (for example a TLS router address and an ACL).
@@ -45,6 +47,20 @@ with Zenoh's default 10 000). The keep-alives (lease/4 = 200 ms) come from Zenoh
 so a busy Python process does not starve them."""
 
 
+DEFAULT_LOW_LATENCY = True
+"""Zenoh's LowLatency unicast transport without a configuration file. A put is written to the
+link's socket in the caller's thread instead of being queued for Zenoh's TX thread and
+batched; the cost of that hand-over (waking the TX thread: an eventfd write, ~25 of the ~40
+py-spy samples of a put in the SITL loop) goes, delivery is sooner (ping-pong of a 700-byte
+sample between two processes: 223-259 µs against 256-328 µs round trip), and the main
+loop over sockets ran faster in 7 of 8 interleaved pairs (paired ratio median 1.044). What
+it gives up (zenoh's DEFAULT_CONFIG.json5): priorities -- Zenoh requires QoS off with it --
+and fragmentation, so a message must fit one batch (64 KiB; skyleash's are under 1 KiB).
+Both ends must ask for it; a peer or router that does not (zenohd's default) gets the
+ordinary transport on that link, so a deployment's router is unaffected (the e2e tests' plain
+sessions connect to the SITL's rover that way)."""
+
+
 class ZenohConfigError(ValueError):
     """Flags or a configuration file that cannot make a session (our configuration's fault)."""
 
@@ -66,6 +82,9 @@ class ZenohOptions:
     the file's value with one."""
     multicast_scouting: bool | None = None
     """``scouting/multicast/enabled``; ``None`` = off without a file, the file's with one."""
+    low_latency: bool | None = None
+    """``transport/unicast/lowlatency`` (and ``qos/enabled`` its opposite, as Zenoh requires);
+    ``None`` = :data:`DEFAULT_LOW_LATENCY` without a file, the file's with one."""
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -119,6 +138,11 @@ def config_entries(opts: ZenohOptions, default_listen: Sequence[str]) -> list[tu
         out.append(("transport/link/tx/lease", str(opts.lease_ms)))
     elif not has_file:
         out.append(("transport/link/tx/lease", str(DEFAULT_LEASE_MS)))
+    low = opts.low_latency if opts.low_latency is not None else (
+        None if has_file else DEFAULT_LOW_LATENCY)
+    if low is not None:
+        out.append(("transport/unicast/lowlatency", json.dumps(low)))
+        out.append(("transport/unicast/qos/enabled", json.dumps(not low)))
     return out
 
 
@@ -170,6 +194,10 @@ def add_zenoh_arguments(parser: Any, *, default_listen: str) -> None:
                         f"None: {DEFAULT_LEASE_MS}, or the config file's")
     parser.add_argument("--zenoh-multicast-scouting", action="store_true", default=None,
                         help="enable UDP multicast scouting; None: off, or the config file's")
+    parser.add_argument("--zenoh-low-latency", choices=("on", "off"), default=None,
+                        help="Zenoh's LowLatency unicast transport (QoS off); it applies on a "
+                        "link whose other end asks for it too; None: "
+                        f"{'on' if DEFAULT_LOW_LATENCY else 'off'}, or the config file's")
 
 
 def options_from_args(args: Any) -> ZenohOptions:
@@ -181,8 +209,9 @@ def options_from_args(args: Any) -> ZenohOptions:
         config_file=args.zenoh_config,
         lease_ms=args.zenoh_lease_ms,
         multicast_scouting=args.zenoh_multicast_scouting,
+        low_latency=None if args.zenoh_low_latency is None else args.zenoh_low_latency == "on",
     )
 
 
-__all__ = ["DEFAULT_LEASE_MS", "MODES", "ZenohConfigError", "ZenohOptions",
+__all__ = ["DEFAULT_LEASE_MS", "DEFAULT_LOW_LATENCY", "MODES", "ZenohConfigError", "ZenohOptions",
            "add_zenoh_arguments", "build_config", "config_entries", "options_from_args"]
