@@ -529,11 +529,13 @@ class Server:
                 if duration_s is not None and self.t_s - sim0 >= duration_s - 1e-9:
                     status = ExitStatus.DURATION
                     break
-                it0, was_engaged = time.monotonic(), engaged
+                it0, was_engaged, t_tick = time.monotonic(), engaged, self.t_s
                 self._engaged = self.lockstep and engaged
                 self._tick_out()
+                it1 = time.monotonic()
                 self._poll(0.0)
                 self._advance()
+                it2 = time.monotonic()
                 if self.lockstep and engaged:
                     deadline = time.monotonic() + self.lockstep_timeout_s
                     self.stats.lockstep_waits += 1
@@ -577,6 +579,13 @@ class Server:
                         self.stats.lockstep_tick_max_s = tick_wall
                     if tick_wall > self.tick_dt_s:
                         self.stats.lockstep_ticks_over_period += 1
+                        log.info("lockstep: tick t=%.3f s took %.1f ms of wall time (over "
+                                 "the %.0f ms period): %.1f ms for the tick (autopilot, "
+                                 "burst, rover), %.1f ms integrating and preparing the next, "
+                                 "%.1f ms waiting for the answer",
+                                 t_tick, tick_wall * 1e3, self.tick_dt_s * 1e3,
+                                 (it1 - it0) * 1e3, (it2 - it1) * 1e3,
+                                 (time.monotonic() - it2) * 1e3)
         finally:
             for s, h in old.items():
                 signal.signal(s, h)

@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import os
 import re
 import signal
 import socket
@@ -64,10 +65,41 @@ def _free_port(kind: int) -> int:
         return int(s.getsockname()[1])
 
 
+PIN_CPUS = True
+"""``run_end_to_end``'s default: the SITL's process on one CPU and the companion's on another
+(:func:`pin_plan`), each with all its threads (Zenoh's are created later and inherit it).
+Unpinned, a Zenoh put's socket write woke the peer's receive thread onto the writer's own CPU,
+where it ran before the put returned (py-spy: a put was 29 % of the serve loop's busy samples,
+34 % of the companion's); pinned, the woken thread runs beside its own process's main thread,
+which is only polling for that very message. The circle over sockets, 20 interleaved pairs
+in three series (the worktree pinned with ``taskset``, then this code): paired ratio median
+1.020, mean 1.038, 14 of 20 faster (series medians 1.046, 0.999, 1.034) -- a small gain
+against this machine's noise, kept because it never costs the loop's own work anything.
+``--no-pin-cpus`` leaves the scheduler free (a machine with other work on those CPUs)."""
+
+
+def pin_plan(enabled: bool = PIN_CPUS) -> tuple[int, int] | None:
+    """(SITL's CPU, companion's CPU): the first two this process may run on, or None when
+    pinning is off or there are fewer than two."""
+    if not enabled or not hasattr(os, "sched_getaffinity"):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    return (cpus[0], cpus[1]) if len(cpus) >= 2 else None
+
+
 @contextlib.contextmanager
-def _process(args: Sequence[str], log_path: Path) -> Iterator[subprocess.Popen[bytes]]:
+def _process(args: Sequence[str], log_path: Path,
+             cpu: int | None = None) -> Iterator[subprocess.Popen[bytes]]:
     log = open(log_path, "wb")   # closed in finally
     proc = subprocess.Popen([sys.executable, *args], stdout=log, stderr=subprocess.STDOUT)
+    if cpu is not None:
+        # at once, while the child's interpreter starts: it has no thread yet, and every
+        # thread it starts (numba's, Zenoh's) inherits its main thread's affinity
+        try:
+            os.sched_setaffinity(proc.pid, {cpu})
+        except OSError as e:   # it exited already, or the CPU went away: run unpinned
+            print(f"skyleash-sitl run: could not pin pid {proc.pid} to CPU {cpu}: {e}",
+                  file=sys.stderr)
     try:
         yield proc
     finally:
@@ -305,10 +337,12 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
                    chaos: tuple[Any, Any, int] | None = None,
                    serve_extra: Sequence[str] = (),
                    companion_extra: Sequence[str] = (),
-                   companion_lockstep: bool | None = None) -> dict[str, Any]:
+                   companion_lockstep: bool | None = None,
+                   pin_cpus: bool = PIN_CPUS) -> dict[str, Any]:
     """Run the scenario over sockets; write the outputs (module docstring); return the
     metrics document.
 
+    ``pin_cpus``: the two processes on two CPUs of their own (:data:`PIN_CPUS`).
     ``realtime``: serve ``--realtime``, the companion at its fixed rate (see :class:`RunPlan`).
     ``chaos`` = (fwd, back, seed): a :class:`sitl.chaos.ChaosProxy` in this process between
     serve's MAVLink and the companion's (PX4 only), ``fwd`` the telemetry direction, ``back``
@@ -349,13 +383,14 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
                                fwd=chaos[0], back=chaos[1], seed=chaos[2]).start()
             stack.callback(proxy.stop)
             wall0 = _run_processes(serve_cmd, comp_cmd, out, timeout_s, mission_start_s,
-                                   progress, settle_s=settle_s)
+                                   progress, settle_s=settle_s, cpus=pin_plan(pin_cpus))
         else:
             for attempt in range(PORT_ATTEMPTS):
                 serve_cmd, comp_cmd, _ = _commands(plan, sc)
                 try:
                     wall0 = _run_processes(serve_cmd, comp_cmd, out, timeout_s,
-                                           mission_start_s, progress, settle_s=settle_s)
+                                           mission_start_s, progress, settle_s=settle_s,
+                                           cpus=pin_plan(pin_cpus))
                     break
                 except RunError:
                     # a port chosen free was taken before the process bound it (another job
@@ -387,12 +422,12 @@ PORT_ATTEMPTS = 3
 
 def _run_processes(serve_cmd: list[str], comp_cmd: list[str], out: Path, timeout_s: float,
                    mission_start_s: float, progress: TextIO | None,
-                   settle_s: float = 0.5) -> float:
+                   settle_s: float = 0.5, cpus: tuple[int, int] | None = None) -> float:
     wall0 = last_line = time.monotonic()
     clog, slog = out / "companion.log", out / "serve.log"
-    with _process(serve_cmd, slog) as sp:
+    with _process(serve_cmd, slog, None if cpus is None else cpus[0]) as sp:
         time.sleep(settle_s)
-        with _process(comp_cmd, clog) as cp:
+        with _process(comp_cmd, clog, None if cpus is None else cpus[1]) as cp:
             while cp.poll() is None:
                 if sp.poll() is not None:
                     raise RunError(f"the SITL exited early ({sp.returncode}); see {slog}")

@@ -83,3 +83,33 @@ def test_run_circle_over_sockets_matches_in_process(tmp_path, autopilot, capsys)
         types = {c.topic: c.msgtype for c in bag.connections}
         assert types["/odom"] == "nav_msgs/msg/Odometry"
         assert bag.message_count > 5000
+
+
+def test_pin_plan_takes_the_first_two_cpus_or_none(monkeypatch):
+    from sitl import run
+
+    assert run.pin_plan(False) is None
+    monkeypatch.setattr(run.os, "sched_getaffinity", lambda pid: {5, 2, 9})
+    assert run.pin_plan(True) == (2, 5)
+    monkeypatch.setattr(run.os, "sched_getaffinity", lambda pid: {3})
+    assert run.pin_plan(True) is None   # one CPU: nothing to pin apart
+
+
+@pytest.mark.timeout(60)
+def test_a_pinned_child_and_the_threads_it_starts_stay_on_its_cpu(tmp_path):
+    """``_process(..., cpu)``: the child's main thread is pinned at once, and a thread it
+    starts afterwards (as Zenoh's are) inherits the pinning."""
+    import os
+
+    from sitl import run
+
+    cpu = sorted(os.sched_getaffinity(0))[-1]
+    code = ("import os, threading, time\n"
+            "seen = []\n"
+            "t = threading.Thread(target=lambda: seen.append(os.sched_getaffinity(0)))\n"
+            "time.sleep(0.5); t.start(); t.join()\n"
+            "print(sorted(os.sched_getaffinity(0)), sorted(seen[0]), flush=True)\n")
+    log = tmp_path / "child.log"
+    with run._process(["-c", code], log, cpu) as proc:
+        assert proc.wait(timeout=30) == 0
+    assert log.read_text().split("\n")[0] == f"[{cpu}] [{cpu}]"

@@ -30,6 +30,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--timeout", type=float, default=900.0, metavar="S",
                    help="give up after this much wall time")
     p.add_argument("--no-figures", action="store_true", help="metrics, report and traces only")
+    p.add_argument("--no-pin-cpus", dest="pin_cpus", action="store_false",
+                   help="leave both processes to the scheduler (default: the SITL on one CPU, "
+                   "the companion on another, when there are two)")
     p.set_defaults(func=run)
 
 
@@ -45,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
         doc = run_end_to_end(args.scenario, out, autopilot=args.autopilot, seed=args.seed,
                              overrides=scenario.parse_overrides(args.param),
                              variant=args.variant, mission_start_s=args.mission_start,
-                             timeout_s=args.timeout, figures=not args.no_figures)
+                             timeout_s=args.timeout, figures=not args.no_figures,
+                             pin_cpus=args.pin_cpus)
     except (scenario.ScenarioError, ParameterError, ValueError) as e:
         print(f"skyleash-sitl run: {e}", file=sys.stderr)
         return 2

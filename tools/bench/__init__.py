@@ -36,9 +36,9 @@ def run_loop_with_children(scenario: str, autopilot: str,
     original = run._process
 
     @contextlib.contextmanager
-    def wrapped(cmd: Sequence[str], log_path: Path) -> Iterator[Any]:
+    def wrapped(cmd: Sequence[str], log_path: Path, cpu: int | None = None) -> Iterator[Any]:
         name = "companion" if "companion" in cmd[:2] else "sitl"
-        with original([*prefix(name), *cmd], log_path) as proc:
+        with original([*prefix(name), *cmd], log_path, cpu) as proc:
             yield proc
 
     run._process = wrapped   # type: ignore[assignment]
