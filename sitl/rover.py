@@ -30,6 +30,29 @@ def clamp_command(cmd: F64, p: RoverParams) -> F64:
     return out
 
 
+def command_limits(p: RoverParams) -> tuple[float, float]:
+    """(max speed [m/s], max turn rate [rad/s]) of one parameter set, as floats (batch 1)."""
+    return (float(np.asarray(vec(p.max_speed_m_s)).reshape(-1)[0]),
+            float(np.asarray(vec(p.max_turn_rate_rad_s)).reshape(-1)[0]))
+
+
+def clamp_command_1(v_m_s: float, w_rad_s: float, limits: tuple[float, float]
+                    ) -> tuple[float, float]:
+    """:func:`clamp_command` of one command on floats (``limits`` from
+    :func:`command_limits`): np.clip's min(max(a, lo), hi), NaN passing through as numpy's
+    does, the same bits (tests/test_rover_node.py) at ~1/10 the cost of the arrays."""
+    vmax, wmax = limits
+    return _clip(v_m_s, -vmax, vmax), _clip(w_rad_s, -wmax, wmax)
+
+
+def _clip(a: float, lo: float, hi: float) -> float:
+    if a < lo:
+        a = lo
+    if a > hi:
+        a = hi
+    return a
+
+
 def rhs(x: F64, cmd: F64, force_n: F64 | None, p: RoverParams) -> F64:
     """dx/dt ``(batch, 4)``. ``cmd`` ``(batch, 2)`` already clamped; ``force_n`` ``(batch, 3)``
     the tether's pull on the rover [N] or None when the rover is unaffected (the paper)."""

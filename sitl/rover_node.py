@@ -295,6 +295,7 @@ class RoverCore:
         self.scenario = scenario
         self.keys = self.params.keys
         self._core_params = cc.CoreParams(rover=self.rover_params)
+        self._limits = rover_plant.command_limits(self.rover_params)
         self.gate = CmdVelGate(self.params.cmd_vel_timeout_s)
         self._leader_override: bool | None = False
         self.leader = False
@@ -509,13 +510,14 @@ class RoverCore:
             p, v = self.scenario.rover_path.at(max(0.0, t_mission))
             if t_mission < 0.0:   # before the mission: wait at the path's start (sitl.loop too)
                 v = np.zeros_like(v)
-            cmd = rover_leader_command(odom, p, v, self._core_params)
+            lc = rover_leader_command(odom, p, v, self._core_params)
+            cmd_v, cmd_w = float(lc[0, 0]), float(lc[0, 1])
         elif hold:
-            cmd = np.zeros((1, 2))
+            cmd_v, cmd_w = 0.0, 0.0
         else:
-            cmd = np.asarray([self.gate.command(now_s)], float)
-        cmd = rover_plant.clamp_command(np.asarray(cmd, float).reshape(1, 2), self.rover_params)
-        self.host.rover_cmd = cmd[0].copy()
+            cmd_v, cmd_w = (float(c) for c in self.gate.command(now_s))
+        cmd_v, cmd_w = rover_plant.clamp_command_1(cmd_v, cmd_w, self._limits)
+        self.host.rover_cmd = np.array([cmd_v, cmd_w])
 
         out, self._pending = self._pending, []
         stamp = self.stamp_ns(now_s)
@@ -534,7 +536,7 @@ class RoverCore:
         if self.params.publish_cmd_vel_out:
             applied = ros2.TwistStampedCmd(
                 stamp_ns=stamp, frame_id=self.params.base_frame_id,
-                twist=ros2.TwistCmd.planar(float(cmd[0, 0]), float(cmd[0, 1])))
+                twist=ros2.TwistCmd.planar(cmd_v, cmd_w))
             out.append(Outgoing("cmd_vel_out",
                                 self.params.ros_topic(f"{self.params.topics.cmd_vel}_out"),
                                 ros2.TWIST_STAMPED, ros2.encode_twist_stamped(applied), stamp))

@@ -128,6 +128,17 @@ def test_turn_rate_is_ccw_positive_in_enu():
     assert odom.angular_flu_rad_s[2] == pytest.approx(0.5, abs=1e-6)
 
 
+@given(st.floats(allow_nan=True, allow_infinity=True),
+       st.floats(allow_nan=True, allow_infinity=True))
+def test_float_clamp_is_the_array_clamp_bit_for_bit(v, w):
+    """rover.clamp_command_1 (the rover node's tick) = rover.clamp_command (the world's), NaN,
+    infinities and signed zeros included."""
+    rp = RoverParams()
+    got = rover_plant.clamp_command_1(v, w, rover_plant.command_limits(rp))
+    want = rover_plant.clamp_command(np.array([[v, w]]), rp)[0]
+    assert struct.pack("<2d", *got) == struct.pack("<2d", *want.tolist())
+
+
 def test_clamps_to_rover_limits():
     host, core = make()
     rp = RoverParams()
