@@ -590,7 +590,7 @@ class RoverCore:
             stamp_ns=stamp, frame_id=self.params.odom_frame_id,
             child_frame_id=self.params.base_frame_id,
             position_enu_m=(float(xy[0]), float(xy[1]), 0.0),
-            orientation_enu_flu_wxyz=ros2.quat_wxyz(q),
+            orientation_enu_flu_wxyz=q,   # floats already (OdometryMsg coerces without numpy)
             linear_flu_m_s=(speed, 0.0, 0.0), angular_flu_rad_s=(0.0, 0.0, wz),
             pose_covariance=pose_cov, twist_covariance=twist_cov)
         return Outgoing("odom", self.params.ros_topic(self.params.topics.odom), ros2.ODOMETRY,
