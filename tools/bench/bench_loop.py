@@ -51,6 +51,11 @@ LOCKSTEP = re.compile(r"in lockstep ([\d.]+) s simulated in ([\d.]+) s wall")
 LONGEST = re.compile(r"longest tick ([\d.]+) ms, (\d+) over (\d+) ms")
 
 
+SLOW_TICK = "lockstep: tick t="
+"""The serve loop's line for an engaged tick over the period (with its three parts): kept per
+round in the result (``lockstep_slow_ticks``), so that a stall can be told apart."""
+
+
 def _in_process(sc: Any, wp: Any, cp: Any) -> float:
     """Wall time [s] of one in-process run of ``sc`` (no sockets)."""
     t0 = time.perf_counter()
@@ -69,6 +74,7 @@ def _sockets(name: str, autopilot: str, variant: str) -> dict[str, Any]:
     lock_sim, lock_wall = (float(ls[-1][0]), float(ls[-1][1])) if ls else (0.0, 0.0)
     lg = LONGEST.findall(slog)
     longest_ms, over = (float(lg[-1][0]), int(lg[-1][1])) if lg else (float("nan"), -1)
+    slow = [ln.split("lockstep: ", 1)[1] for ln in slog.splitlines() if SLOW_TICK in ln]
     m = SUMMARY.search(log)
     compute = None
     if m:
@@ -80,6 +86,7 @@ def _sockets(name: str, autopilot: str, variant: str) -> dict[str, Any]:
             "lockstep_wall_s": lock_wall,
             "lockstep_real_time_factor": lock_sim / lock_wall if lock_wall > 0 else float("nan"),
             "lockstep_longest_tick_ms": longest_ms, "lockstep_ticks_over_period": over,
+            "lockstep_slow_ticks": slow,
             "companion_tick": compute, "rms_m": doc["variants"][variant]["rms_m"]}
 
 
@@ -118,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['lockstep_longest_tick_ms']:.1f} ms ({r['lockstep_ticks_over_period']} over "
               f"20 ms); whole run {r['sockets_real_time_factor']:.1f}×; RMS {r['rms_m']:.5f} m",
               flush=True)
+        for line in r["lockstep_slow_ticks"]:
+            print(f"  slow: {line}", flush=True)
 
     def med(key: str) -> float:
         return float(statistics.median(r[key] for r in rounds))
