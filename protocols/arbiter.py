@@ -75,6 +75,10 @@ class Role(enum.Enum):
     """Stop: quad holds position, rover zero velocity.  The default when in doubt."""
 
 
+_ROUNDING_S = 1e-9
+"""An age this far below 0 [s] is round-off, not a stamp from the future: a command stamped at
+the instant its bound allows maps to an age of exactly 0 in exact arithmetic (with ρ = 0)."""
+
 # --------------------------------------------------------------------------------------------
 # Parameters
 
@@ -105,6 +109,15 @@ class ArbiterParams:
     imply "leader until the next tick"."""
     sync_samples: int = 8
     """How many request/reply pairs a participant keeps to bound the arbiter's clock."""
+    authority_clock_step_s: float = 0.02
+    """The arbiter's clock may advance in steps of up to this [s]: a reading A may be followed
+    at once by A + step. The companion's arbiter reads the vehicle clock, which in lockstep
+    advances once per control tick (20 ms at 50 Hz); bounding it as a continuous clock made a
+    rover's cmd_vel, stamped at the tick the companion computed it, look up to a step *in
+    the future* whenever a poll was answered before that tick's ATTITUDE was in -- and
+    refused ('fenced') until that reply left the last :attr:`sync_samples`, 0.8 s (seen in
+    lockstep circle runs: 41 commands refused at 55.3 s, RMS 0.129 m instead of 0.126 m). It
+    only ever makes a mapped stamp earlier (an age larger), so no age is underestimated."""
 
     def __post_init__(self) -> None:
         for name in ("lease_s", "renew_period_s", "max_force_age_s", "max_command_age_s"):
@@ -119,6 +132,8 @@ class ArbiterParams:
             raise LocalProtocolError("tick_guard_s must be finite and >= 0")
         if self.sync_samples < 1:
             raise LocalProtocolError("sync_samples must be >= 1")
+        if not (math.isfinite(self.authority_clock_step_s) and self.authority_clock_step_s >= 0):
+            raise LocalProtocolError("authority_clock_step_s must be finite and >= 0")
 
     @property
     def holder_lease_s(self) -> float:
@@ -622,13 +637,24 @@ class Participant:
     def local_time_of(self, authority_time_s: float) -> float | None:
         """The earliest local time [s] at which the arbiter's clock can have read
         ``authority_time_s`` (None before the first reply).  Turns a stamp made by the
-        companion into a local stamp whose age is never underestimated."""
+        companion into a local stamp whose age is never underestimated.
+
+        Each reply bounds it: the arbiter read ``t_auth`` no earlier than the request went out
+        (``t_req``), and its clock runs within ±ρ of ours, so it read x ≥ t_auth no earlier
+        than t_req + slow·(x − t_auth), and x < t_auth no earlier than t_req − fast·(t_auth −
+        x); the best bound of the last :attr:`ArbiterParams.sync_samples` replies counts. A
+        clock that advances in steps (:attr:`ArbiterParams.authority_clock_step_s`) is bounded
+        as the continuous one a step behind its readings."""
         if not self._sync:
             return None
         best = -math.inf
+        step = self.params.authority_clock_step_s
         for t_auth, c_slow, c_fast in self._sync:
-            lb = (authority_time_s * self._slow + c_slow if authority_time_s >= t_auth
-                  else authority_time_s * self._fast + c_fast)
+            # a stepped clock: when it read t_auth, its underlying value was anywhere in
+            # [t_auth, t_auth + step), so any reading x stood for a value up to a step below
+            # x: the continuous bounds of x - step (at step 0, of x itself)
+            x = authority_time_s - step
+            lb = x * self._slow + c_slow if x >= t_auth else x * self._fast + c_fast
             if lb > best:
                 best = lb
         return best
@@ -671,7 +697,7 @@ class Participant:
 
     def _fresh(self, stamp: float, now: float, limit_s: float) -> bool:
         age = now - stamp
-        return 0.0 <= age <= self.params.local_age_limit(limit_s)
+        return -_ROUNDING_S <= age <= self.params.local_age_limit(limit_s)
 
     def _advance(self, now: float) -> None:
         if not now >= self._now:  # also catches NaN

@@ -352,7 +352,59 @@ def test_local_time_of_bounds_the_arbiters_clock_under_drift():
         bound = p.local_time_of(a(true_s))
         assert bound is not None
         assert bound <= l(true_s) + 1e-12
-        assert l(true_s) - bound < 0.03 + 0.02  # delay + 2ρ·(time since the sample)
+        # delay + the clock's step + 2ρ·(time since the sample)
+        assert l(true_s) - bound < 0.03 + P.authority_clock_step_s + 0.02
+
+
+@pytest.mark.parametrize("step_s", [0.02, 0.0])
+def test_local_time_of_bounds_a_stepped_arbiter_clock(step_s):
+    """The companion's arbiter reads the vehicle clock, which in lockstep moves once per 20 ms
+    tick: a(T) = 20 ms·floor(T / 20 ms). Polls every 0.1 s off that grid, each answered at a
+    random instant up to 30 ms after it was sent. With ``authority_clock_step_s`` = 0.02 (the
+    default) the mapped stamp of any reading is never later than the earliest true local time
+    of that reading (its step's start): no age is underestimated, none is seen in the future.
+    With 0,
+    as before the option, some reading maps later than that: a fresh command looked up to a
+    step in the future, and was refused."""
+    rng = random.Random(4)
+    tick = 0.02
+    a = lambda t: tick * math.floor(t / tick + 1e-9)  # noqa: E731
+    p = Participant(Side.ROVER, ArbiterParams(authority_clock_step_s=step_s))
+    late = 0
+    t = 0.013   # the polls off the clock's 20 ms grid, as the rover's are off the companion's
+    for _ in range(200):
+        req = _request(p, t)
+        t_req = p.deadline() - P.renew_period_s   # the request went out at its poll time
+        answered = t_req + rng.uniform(0.0, 0.03)
+        p.receive(Reply(Side.ROVER, req.seq, 0, Leader.NOBODY, 0.5, a(answered)),
+                  answered + 0.001)
+        for k in range(-3, 8):   # readings around the answer's, before and after it
+            reading = a(answered) + k * tick
+            bound = p.local_time_of(reading)
+            assert bound is not None
+            if bound > reading + 1e-12:   # read no earlier than its step's start
+                late += 1
+        t = t_req + P.renew_period_s
+    if step_s > 0:
+        assert late == 0
+    else:
+        assert late > 0
+
+
+def test_a_command_from_the_companions_tick_is_fresh_in_lockstep():
+    """The lockstep case the step is for: the rover polls at its tick t = 1.02 s (ahead, while
+    the companion computes the tick 1.00); the companion answers before the ATTITUDE of 1.00
+    is in, its clock still at 0.98. The cmd_vel it then computes for 1.00 arrives at the
+    rover's tick 1.02: its mapped stamp is 1.02 (age 0), accepted; with a continuous-clock
+    bound (step 0) it mapped to 1.0398, 'in the future', and was refused."""
+    for step_s, accepted in ((0.02, True), (0.0, False)):
+        p = Participant(Side.ROVER, ArbiterParams(authority_clock_step_s=step_s))
+        req = _request(p, 1.02)
+        p.receive(_reply(p, req, 1, Leader.QUAD, t_auth=0.98), 1.02)
+        assert p.role(1.02) is Role.FOLLOW
+        stamp = p.local_time_of(1.00)
+        assert stamp is not None
+        assert p.accept_command(1, stamp, 1.02) is accepted, (step_s, stamp)
 
 
 # ============================================================================================
