@@ -48,17 +48,19 @@ so a busy Python process does not starve them."""
 
 
 DEFAULT_LOW_LATENCY = True
-"""Zenoh's LowLatency unicast transport without a configuration file. A put is written to the
-link's socket in the caller's thread instead of being queued for Zenoh's TX thread and
-batched; the cost of that hand-over (waking the TX thread: an eventfd write, ~25 of the ~40
-py-spy samples of a put in the SITL loop) goes, delivery is sooner (ping-pong of a 700-byte
-sample between two processes: 223-259 µs against 256-328 µs round trip), and the main
-loop over sockets ran faster in 7 of 8 interleaved pairs (paired ratio median 1.044); with
-the two processes pinned to their CPUs (``sitl.run.PIN_CPUS``), turning it off made the loop
-slower in 8 of 8 pairs (paired ratio median 0.901). What
-it gives up (zenoh's DEFAULT_CONFIG.json5): priorities -- Zenoh requires QoS off with it --
-and fragmentation, so a message must fit one batch (64 KiB; skyleash's are under 1 KiB).
-Both ends must ask for it; a peer or router that does not (zenohd's default) gets the
+"""Zenoh's LowLatency unicast transport without a configuration file.
+
+A put is written to the link's socket in the caller's thread instead of being queued for
+Zenoh's TX thread and batched. The cost of that hand-over (waking the TX thread: an eventfd
+write, ~25 of the ~40 py-spy samples of a put in the SITL loop) goes, and delivery is sooner
+(ping-pong of a 700-byte sample between two processes: 223-259 µs against 256-328 µs round
+trip). The main loop over sockets ran faster in 7 of 8 interleaved pairs (paired ratio median
+1.044); with the two processes pinned to their CPUs (``sitl.run.PIN_CPUS``), turning it off
+made the loop slower in 8 of 8 pairs (paired ratio median 0.901).
+
+What it gives up (zenoh's DEFAULT_CONFIG.json5): priorities -- Zenoh requires QoS off with
+it -- and fragmentation, so a message must fit one batch (64 KiB; skyleash's are under
+1 KiB). Both ends must ask for it; a peer or router that does not (zenohd's default) gets the
 ordinary transport on that link, so a deployment's router is unaffected (the e2e tests' plain
 sessions connect to the SITL's rover that way)."""
 
