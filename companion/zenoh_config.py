@@ -14,8 +14,8 @@ Without a configuration file we therefore set, explicitly:
 - ``scouting/multicast/enabled`` = false;
 - ``transport/link/tx/lease`` = 800 ms (keep-alive every lease/4 = 200 ms), so a frozen or
   unplugged peer is dropped, and its liveliness tokens deleted, in about one second;
-- ``transport/unicast/lowlatency`` = true with ``transport/unicast/qos/enabled`` = false
-  (:data:`DEFAULT_LOW_LATENCY`, ``--zenoh-low-latency on|off``).
+- ``transport/unicast/lowlatency`` and ``transport/unicast/qos/enabled`` as
+  :data:`DEFAULT_LOW_LATENCY` says (off: Zenoh's own; ``--zenoh-low-latency on|off``).
 
 With ``--zenoh-config FILE.json5`` the file is the base and *none* of those defaults is
 applied: a deployment file says what it means (for example a TLS router address and an ACL).
@@ -47,22 +47,25 @@ with Zenoh's default 10 000). The keep-alives (lease/4 = 200 ms) come from Zenoh
 so a busy Python process does not starve them."""
 
 
-DEFAULT_LOW_LATENCY = True
-"""Zenoh's LowLatency unicast transport without a configuration file.
+DEFAULT_LOW_LATENCY = False
+"""Zenoh's LowLatency unicast transport without a configuration file: off, as Zenoh ships it;
+``skyleash-sitl run`` turns it on for its two processes (``--zenoh-low-latency on``).
 
-A put is written to the link's socket in the caller's thread instead of being queued for
-Zenoh's TX thread and batched. The cost of that hand-over (waking the TX thread: an eventfd
+With it a put is written to the link's socket in the caller's thread instead of being queued
+for Zenoh's TX thread and batched. The cost of that hand-over (waking the TX thread: an eventfd
 write, ~25 of the ~40 py-spy samples of a put in the SITL loop) goes, and delivery is sooner
 (ping-pong of a 700-byte sample between two processes: 223-259 µs against 256-328 µs round
 trip). The main loop over sockets ran faster in 7 of 8 interleaved pairs (paired ratio median
 1.044); with the two processes pinned to their CPUs (``sitl.run.PIN_CPUS``), turning it off
 made the loop slower in 8 of 8 pairs (paired ratio median 0.901).
 
-What it gives up (zenoh's DEFAULT_CONFIG.json5): priorities -- Zenoh requires QoS off with
-it -- and fragmentation, so a message must fit one batch (64 KiB; skyleash's are under
-1 KiB). Both ends must ask for it; a peer or router that does not (zenohd's default) gets the
-ordinary transport on that link, so a deployment's router is unaffected (the e2e tests' plain
-sessions connect to the SITL's rover that way)."""
+Why not on by default: a peer left as Zenoh ships it, on a session with a LowLatency peer,
+lost the rover's odometry partway through a run once the machine was loaded
+(tests/test_arbiter_link_e2e.py's plain-Zenoh tap beside a busy loop: 6 failures in 6; 4
+passes in 4 with it off, and with the code before it). So it is for links whose both ends are
+ours. It also gives up (zenoh's DEFAULT_CONFIG.json5) priorities -- Zenoh requires QoS off
+with it -- and fragmentation, so a message must fit one batch (64 KiB; skyleash's are under
+1 KiB)."""
 
 
 class ZenohConfigError(ValueError):

@@ -65,6 +65,11 @@ def _free_port(kind: int) -> int:
         return int(s.getsockname()[1])
 
 
+LOW_LATENCY = ("--zenoh-low-latency", "on")
+"""Both processes of the main job on Zenoh's LowLatency transport: the only Zenoh peers of the
+run are these two (``companion.zenoh_config.DEFAULT_LOW_LATENCY`` says what it gains, and why
+it is not every session's default)."""
+
 PIN_CPUS = True
 """``run_end_to_end``'s default: the SITL's process on one CPU and the companion's on another
 (:func:`pin_plan`), each with all its threads (Zenoh's are created later and inherit it).
@@ -176,7 +181,8 @@ def _commands(plan: RunPlan, sc: scenario.Scenario,
              "--seed", str(plan.seed), "--duration", repr(end_s),
              # the metrics' true tether force, every tick, into quad.tlog only: the
              # companion never reads it, so it stays off the wire (4 frames a tick)
-             "--truth-rate", "50", "--truth-to", "record", "--cmd-vel-out", "record"]
+             "--truth-rate", "50", "--truth-to", "record", "--cmd-vel-out", "record",
+             *LOW_LATENCY]
     for k, v in plan.world_overrides.items():
         serve += ["--param", f"{k}={v}"]
     serve += list(plan.serve_extra)
@@ -189,7 +195,8 @@ def _commands(plan: RunPlan, sc: scenario.Scenario,
                  *(("--lockstep",) if (not plan.realtime if plan.companion_lockstep is None
                                        else plan.companion_lockstep) else ()),
                  "--mission-start", repr(plan.mission_start_s),
-                 "--record", str(plan.out / "companion.tlog"), *plan.companion_extra]
+                 "--record", str(plan.out / "companion.tlog"), *LOW_LATENCY,
+                 *plan.companion_extra]
     return serve, companion, mport if plan.autopilot == "px4" else 0
 
 

@@ -172,7 +172,9 @@ def test_quad_leads_then_the_rover_one_leader_bumpless(tmp_path):
     # ... and drove its own path while leading (after a settling second)
     errs = [math.dist((x, y), rover_path(t - MISSION_START)) for t, x, y in tap.odom
             if t_rover_lead + 1.0 <= t <= MISSION_START + 20.0]
-    assert len(errs) > 200
+    span = (tap.odom[0][0], tap.odom[-1][0]) if tap.odom else None
+    assert len(errs) > 200, (f"{len(tap.odom)} odometry samples at the tap, stamps {span}; "
+                             f"lead at {t_rover_lead}", stext[-1500:])
     rms = math.sqrt(sum(e * e for e in errs) / len(errs))
     assert rms < 0.15, f"rover path RMS {rms:.3f} m"
     # the follower's reference does not jump at the switch

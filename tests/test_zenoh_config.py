@@ -26,12 +26,15 @@ def test_defaults_are_a_loopback_peer_without_scouting_and_a_1s_lease():
         "listen/endpoints": json.dumps(LOOP),
         "scouting/multicast/enabled": "false",
         "transport/link/tx/lease": "800",
-        "transport/unicast/lowlatency": "true",
-        "transport/unicast/qos/enabled": "false",
+        "transport/unicast/lowlatency": "false",
+        "transport/unicast/qos/enabled": "true",
     }
     cfg = zc.build_config(zc.ZenohOptions(), LOOP)
-    assert json.loads(cfg.get_json("transport/unicast/lowlatency")) is True
-    assert json.loads(cfg.get_json("transport/unicast/qos/enabled")) is False
+    assert json.loads(cfg.get_json("transport/unicast/lowlatency")) is False
+    assert json.loads(cfg.get_json("transport/unicast/qos/enabled")) is True
+    e = entries(low_latency=True)
+    assert (e["transport/unicast/lowlatency"], e["transport/unicast/qos/enabled"]) == \
+        ("true", "false")
     assert json.loads(cfg.get_json("mode")) == "peer"
     assert json.loads(cfg.get_json("listen/endpoints")) == LOOP
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
@@ -103,15 +106,17 @@ def test_the_flags_parse_into_options():
 @pytest.mark.timeout(30)
 @pytest.mark.parametrize("other", [None, False], ids=["both-low-latency", "other-default"])
 def test_low_latency_peers_talk_to_each_other_and_to_an_ordinary_peer(other):
-    """A session with skyleash's defaults (low latency on) delivers to and from a peer with the
-    same defaults, and to and from one that leaves the transport as Zenoh ships it (a
-    router's, rmw_zenoh's): Zenoh settles on a transport both ends accept."""
+    """A session with low latency on (the main job's) delivers to and from a peer with it on,
+    and to and from one that leaves the transport as Zenoh ships it (a router's, rmw_zenoh's):
+    Zenoh settles on a transport both ends accept. (Under CPU load the second case lost
+    samples in a longer run: companion.zenoh_config.DEFAULT_LOW_LATENCY.)"""
     import zenoh
 
     port = free_port()
-    ours = zc.build_config(zc.ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), [])
+    ours = zc.build_config(zc.ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",),
+                                           low_latency=True), [])
     theirs = zc.build_config(zc.ZenohOptions(listen=(), connect=(f"tcp/127.0.0.1:{port}",),
-                                             low_latency=other), [])
+                                             low_latency=True if other is None else other), [])
     if other is False:   # as Zenoh ships it: the keys not set at all
         theirs = zenoh.Config()
         theirs.insert_json5("mode", '"peer"')
