@@ -445,8 +445,10 @@ class Server:
             self._await(self._answered_first)
         self._send(control)
         self._send(self.ap.tick_rest(self.t_s))
-        self._write_record([self._record_codec.encode_payload(cls, payload)
-                            for cls, payload in self.ap.take_truth_off_wire()])
+        off_wire = self.ap.take_truth_off_wire()   # taken every tick, framed only if kept
+        if self._record is not None:
+            self._write_record([self._record_codec.encode_payload(cls, payload)
+                                for cls, payload in off_wire])
         for f in self._late_tickers:
             f(self.t_s)
 

@@ -381,6 +381,7 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
     # SITL freewheels until the first answer
     settle_s = 2.5 if realtime else 0.5
     proxy = None
+    cpus = pin_plan(pin_cpus)
     with contextlib.ExitStack() as stack:
         if chaos is not None:
             from sitl.chaos import ChaosProxy
@@ -390,14 +391,14 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
                                fwd=chaos[0], back=chaos[1], seed=chaos[2]).start()
             stack.callback(proxy.stop)
             wall0 = _run_processes(serve_cmd, comp_cmd, out, timeout_s, mission_start_s,
-                                   progress, settle_s=settle_s, cpus=pin_plan(pin_cpus))
+                                   progress, settle_s=settle_s, cpus=cpus)
         else:
             for attempt in range(PORT_ATTEMPTS):
                 serve_cmd, comp_cmd, _ = _commands(plan, sc)
                 try:
                     wall0 = _run_processes(serve_cmd, comp_cmd, out, timeout_s,
                                            mission_start_s, progress, settle_s=settle_s,
-                                           cpus=pin_plan(pin_cpus))
+                                           cpus=cpus)
                     break
                 except RunError:
                     # a port chosen free was taken before the process bound it (another job
