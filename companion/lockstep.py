@@ -1,5 +1,6 @@
 """The loops of the SITL and the companion: waiting for a lockstep peer (poll before sleeping),
-and the heap at the loop's start (:func:`freeze_startup_heap`).
+the heap at the loop's start (:func:`freeze_startup_heap`), and where the process's other
+threads run (:func:`pin_other_threads`).
 
 A lockstep exchange waits ~1 ms of wall time for the peer's answer, every tick. Sleeping in
 ``select`` for it costs a wake-up and a cold CPU each time (the core step: 95 µs back to back,
@@ -11,11 +12,15 @@ a bounded time first, yielding the CPU at each poll, then sleep for the rest.
 from __future__ import annotations
 
 import gc
+import logging
 import os
 import selectors
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Set
 from typing import Any
+
+log = logging.getLogger("skyleash.lockstep")
 
 
 def freeze_startup_heap() -> None:
@@ -26,6 +31,50 @@ def freeze_startup_heap() -> None:
     the loop starts."""
     gc.collect()
     gc.freeze()
+
+
+def parse_cpus(text: str) -> frozenset[int]:
+    """``"1"``, ``"0,1"``: a set of CPU numbers (``--zenoh-cpus``); ValueError for anything
+    else (empty, negative, not a number)."""
+    try:
+        cpus = frozenset(int(part) for part in text.split(","))
+    except ValueError:
+        raise ValueError(f"expected CPU numbers like 1 or 0,1, got {text!r}") from None
+    if not cpus or min(cpus) < 0:
+        raise ValueError(f"expected CPU numbers like 1 or 0,1, got {text!r}")
+    return cpus
+
+
+def pin_other_threads(cpus: Set[int] | None) -> int:
+    """Move every thread of this process except the calling one -- at a loop's start: Zenoh's
+    runtime threads -- to ``cpus`` (``--zenoh-cpus``); the caller keeps its own CPUs. Returns
+    how many threads were moved (0: ``cpus`` None, or not Linux). A thread started later
+    inherits its starter's CPUs: Zenoh's own start from Zenoh's. A CPU this process may not
+    use, or a thread gone meanwhile, is logged and skipped: the loop runs anyway.
+
+    Why (``sitl.run.ZENOH_CPUS``): in the main job each process's main thread has a CPU of
+    its own, and its Zenoh threads -- woken by every message -- then run on the *other*
+    process's CPU, instead of preempting the very thread that waits for what they carry."""
+    if cpus is None or not hasattr(os, "sched_setaffinity"):
+        return 0
+    me = threading.get_native_id()
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError as e:
+        log.warning("event=pin_threads_failed cpus=%s error=%r", sorted(cpus), e)
+        return 0
+    moved = 0
+    for tid in tids:
+        if tid == me:
+            continue
+        try:
+            os.sched_setaffinity(tid, cpus)
+            moved += 1
+        except OSError as e:   # gone, or a CPU not ours: that thread stays where it was
+            log.warning("event=pin_thread_failed tid=%d cpus=%s error=%r", tid, sorted(cpus), e)
+    log.info("event=pin_threads cpus=%s threads=%d main_thread_cpus=%s", sorted(cpus), moved,
+             sorted(os.sched_getaffinity(0)))
+    return moved
 
 
 def select_spinning(sel: selectors.BaseSelector, timeout_s: float, spin_s: float,
@@ -48,4 +97,4 @@ def select_spinning(sel: selectors.BaseSelector, timeout_s: float, spin_s: float
     return sel.select(timeout_s - spin)
 
 
-__all__ = ["select_spinning"]
+__all__ = ["freeze_startup_heap", "parse_cpus", "pin_other_threads", "select_spinning"]

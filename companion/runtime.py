@@ -43,7 +43,7 @@ from companion import supervisor as sv
 from companion.core import core as cc
 from companion.core import eso, roles
 from companion.core.telemetry import RoverOdometry
-from companion.lockstep import freeze_startup_heap, select_spinning
+from companion.lockstep import freeze_startup_heap, pin_other_threads, select_spinning
 from companion.mavlink_link import MavlinkLink, control_mode_name, takeoff_steps
 from companion.mavlink_state import (
     LANDED_STATE_IN_AIR,
@@ -90,6 +90,9 @@ class RuntimeConfig:
     rate_hz: float = 50.0
     lockstep: bool = False
     lockstep_spin_s: float = 0.003
+    zenoh_cpus: frozenset[int] | None = None
+    """The CPUs for the process's other threads -- Zenoh's -- from the loop's start
+    (``--zenoh-cpus``, :func:`companion.lockstep.pin_other_threads`); None: left alone."""
     """Lockstep: poll the MAVLink socket this long [s] for the next tick's telemetry before
     sleeping in ``select`` (``--lockstep-spin``; 0: sleep at once). Waking from a sleep costs
     a wake-up and a cold CPU every tick: the core step measures 95 µs back to back, 294 µs
@@ -621,6 +624,7 @@ class Runtime:
         """Until STOPPED (signal, duration, mission end) and the grace period; returns 0."""
         period = 1.0 / self.cfg.rate_hz
         freeze_startup_heap()
+        pin_other_threads(self.cfg.zenoh_cpus)
         sel = selectors.DefaultSelector()
         registered: int | None = None
         next_tick = self.clock()

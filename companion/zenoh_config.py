@@ -29,6 +29,7 @@ check; :func:`build_config` turns them into a :class:`zenoh.Config` without open
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 from collections.abc import Sequence
@@ -205,6 +206,18 @@ def add_zenoh_arguments(parser: Any, *, default_listen: str) -> None:
                         help="Zenoh's LowLatency unicast transport (QoS off); it applies on a "
                         "link whose other end asks for it too; None: "
                         f"{'on' if DEFAULT_LOW_LATENCY else 'off'}, or the config file's")
+    parser.add_argument("--zenoh-cpus", type=_cpus_arg, default=None, metavar="CPU[,CPU...]",
+                        help="run the process's Zenoh threads (all but the main thread) on "
+                        "these CPUs, from the loop's start "
+                        "(companion.lockstep.pin_other_threads); None: where they started")
+
+
+def _cpus_arg(text: str) -> frozenset[int]:
+    from companion.lockstep import parse_cpus
+    try:
+        return parse_cpus(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def options_from_args(args: Any) -> ZenohOptions:

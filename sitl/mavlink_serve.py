@@ -42,7 +42,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, BinaryIO
 
-from companion.lockstep import freeze_startup_heap, select_spinning
+from companion.lockstep import freeze_startup_heap, pin_other_threads, select_spinning
 from protocols import gate
 from protocols.mavlink import urls
 from protocols.mavlink.codec import Codec, Frame
@@ -298,7 +298,8 @@ class Server:
                  awaiting: Sequence[Callable[[], int]] = (),
                  answered_first: Sequence[Callable[[], int]] = (),
                  preparers: Sequence[Callable[[float], object]] = (),
-                 signing: LinkSigning | None = None) -> None:
+                 signing: LinkSigning | None = None,
+                 zenoh_cpus: frozenset[int] | None = None) -> None:
         if speedup <= 0:
             raise ValueError("speedup must be > 0")
         self.host, self.ap = host, autopilot
@@ -317,6 +318,9 @@ class Server:
         self._answered_first = list(answered_first)
         self._engaged = False
         self._preparers = list(preparers)
+        self.zenoh_cpus = zenoh_cpus
+        """The CPUs for the process's other threads -- the rover node's Zenoh -- from the
+        loop's start (``--zenoh-cpus``, :func:`companion.lockstep.pin_other_threads`)."""
         self.signing = signing
         """MAVLink 2 signing on every link (None: off): out signed, in checked first."""
         self._codec = Codec(autopilot.sysid, autopilot.compid)
@@ -517,6 +521,7 @@ class Server:
         for s in old:
             signal.signal(s, lambda *_: self.stop())
         freeze_startup_heap()
+        pin_other_threads(self.zenoh_cpus)
         wall0 = time.monotonic()
         sim0 = self.t_s
         status = ExitStatus.INTERRUPTED

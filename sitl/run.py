@@ -83,6 +83,18 @@ against this machine's noise, kept because it never costs the loop's own work an
 ``--no-pin-cpus`` leaves the scheduler free (a machine with other work on those CPUs)."""
 
 
+ZENOH_CPUS = True
+"""With :data:`PIN_CPUS`: from its loop's start, each process's Zenoh threads run on the
+*other* process's CPU (``--zenoh-cpus``, :func:`companion.lockstep.pin_other_threads`), its
+main thread staying on its own. A message one process sends then wakes the receiver's Zenoh
+thread on the sender's CPU, whose main thread is about to wait for the answer anyway, instead
+of on the receiver's own, where it preempted the very thread about to need that message
+(their Zenoh threads use ~10 ms of CPU a run in all: the cost was the preemption, not the
+work). The circle over sockets, 8 interleaved pairs against the commit before: paired ratio
+median 1.050, mean 1.066, 8 of 8 faster; moving the threads to both CPUs instead was slower
+than leaving them pinned (6 of 6)."""
+
+
 def pin_plan(enabled: bool = PIN_CPUS) -> tuple[int, int] | None:
     """(SITL's CPU, companion's CPU): the first two this process may run on, or None when
     pinning is off or there are fewer than two."""
@@ -433,6 +445,9 @@ def _run_processes(serve_cmd: list[str], comp_cmd: list[str], out: Path, timeout
                    settle_s: float = 0.5, cpus: tuple[int, int] | None = None) -> float:
     wall0 = last_line = time.monotonic()
     clog, slog = out / "companion.log", out / "serve.log"
+    if cpus is not None and ZENOH_CPUS:   # each one's Zenoh threads on the other's CPU
+        serve_cmd = [*serve_cmd, "--zenoh-cpus", str(cpus[1])]
+        comp_cmd = [*comp_cmd, "--zenoh-cpus", str(cpus[0])]
     with _process(serve_cmd, slog, None if cpus is None else cpus[0]) as sp:
         time.sleep(settle_s)
         with _process(comp_cmd, clog, None if cpus is None else cpus[1]) as cp:

@@ -113,3 +113,62 @@ def test_a_pinned_child_and_the_threads_it_starts_stay_on_its_cpu(tmp_path):
     with run._process(["-c", code], log, cpu) as proc:
         assert proc.wait(timeout=30) == 0
     assert log.read_text().split("\n")[0] == f"[{cpu}] [{cpu}]"
+
+
+def test_parse_cpus_takes_a_list_and_refuses_anything_else():
+    from companion.lockstep import parse_cpus
+
+    assert parse_cpus("1") == {1}
+    assert parse_cpus("0,3") == {0, 3}
+    for bad in ("", "a", "-1", "1,,2", "1.5"):
+        with pytest.raises(ValueError, match="CPU numbers"):
+            parse_cpus(bad)
+
+
+def test_the_zenoh_cpus_flag_refuses_garbage_with_a_clear_error():
+    import argparse
+
+    from companion import zenoh_config
+
+    p = argparse.ArgumentParser()
+    zenoh_config.add_zenoh_arguments(p, default_listen="tcp/127.0.0.1:0")
+    assert p.parse_args(["--zenoh-cpus", "0,1"]).zenoh_cpus == {0, 1}
+    assert p.parse_args([]).zenoh_cpus is None
+    with pytest.raises(SystemExit):
+        p.parse_args(["--zenoh-cpus", "one"])
+
+
+@pytest.mark.timeout(60)
+def test_pin_other_threads_moves_every_thread_but_the_callers():
+    """``pin_other_threads``: the threads already running (Zenoh's, at a loop's start) go to
+    the CPUs given, the calling thread keeps its own, and a thread one of the moved threads
+    starts afterwards inherits theirs. In a child process: it moves every thread it finds."""
+    import os
+
+    if not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("needs Linux and two CPUs")
+    main_cpu, other = sorted(os.sched_getaffinity(0))[:2]
+    code = (
+        "import os, threading, time\n"
+        "from companion.lockstep import pin_other_threads\n"
+        f"os.sched_setaffinity(0, {{{main_cpu}}})\n"
+        "go, seen = threading.Event(), []\n"
+        "def worker():\n"
+        "    go.wait()\n"
+        "    seen.append(sorted(os.sched_getaffinity(0)))\n"
+        "    t = threading.Thread(target=lambda: seen.append(sorted(os.sched_getaffinity(0))))\n"
+        "    t.start(); t.join()\n"
+        "w = threading.Thread(target=worker); w.start()\n"
+        f"n = pin_other_threads({{{other}}})\n"
+        "go.set(); w.join()\n"
+        "print(n, sorted(os.sched_getaffinity(0)), seen[0], seen[1], flush=True)\n"
+        "print(pin_other_threads(None), flush=True)\n")
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=30, cwd=Path(__file__).resolve().parents[1])
+    assert res.returncode == 0, res.stderr
+    first, second = res.stdout.splitlines()[:2]
+    assert first == f"1 [{main_cpu}] [{other}] [{other}]"
+    assert second == "0"

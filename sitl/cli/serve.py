@@ -266,7 +266,8 @@ def _serve(args: argparse.Namespace, host: Any, ap: Any, endpoints: Any, record:
                     lockstep_spin_s=args.lockstep_spin / 1000.0,
                     record=record, tickers=tickers, late_tickers=late_tickers, awaiting=awaiting,
                     answered_first=answered_first,
-                    preparers=preparers, signing=args.signing)
+                    preparers=preparers, signing=args.signing,
+                    zenoh_cpus=getattr(args, "zenoh_cpus", None))
     try:
         server.open()
     except OSError as e:
