@@ -85,6 +85,7 @@ class ArbiterHost:
         self.queries = 0
         self.operator_requests = 0
         self._now = float("-inf")
+        self._serviced_at = float("-inf")
         self._last_role: tuple[Role, int] | None = None
 
     def _clock(self, now: float) -> float:
@@ -129,8 +130,17 @@ class ArbiterHost:
 
     def service(self, now: float, mission_t_s: float) -> None:
         """Once per tick: schedule → desire, deadlines, and the quad's poll/renew against the
-        local arbiter."""
+        local arbiter. Again at the same clock reading it does nothing: the exchange steps
+        with the autopilot's clock, and in lockstep that clock stands still between ticks,
+        while the runtime may tick in between on the wall clock (its watchdogs' ticks). Such
+        a tick used to send the quad's release of a revoked lead a tick early whenever it fell
+        between a tick and the rover's poll (a wall-clock race): the rover was then granted
+        the lead one poll sooner (0.12 s), about one lockstep circle in 30-60, RMS 0.1267
+        instead of 0.1259 m (tests/test_arbiter_link.py)."""
         t = self._clock(now)
+        if t == self._serviced_at:
+            return
+        self._serviced_at = t
         arb = self.arbiter
         assert arb is not None
         sc = self.mission.scenario

@@ -6,6 +6,7 @@ the real queryable and ``get`` (marked e2e)."""
 
 from __future__ import annotations
 
+import itertools
 import time
 
 import numpy as np
@@ -43,8 +44,12 @@ class Pair:
     """Companion (arbiter + quad participant) and rover core on one simulated clock; queries
     and replies, and cmd_vel, each take one tick."""
 
-    def __init__(self, tmp_path, text: str = SCHEDULE, *, ahead: bool = False) -> None:
+    def __init__(self, tmp_path, text: str = SCHEDULE, *, ahead: bool = False,
+                 extra_service: bool = False) -> None:
         self.ahead = ahead
+        self.extra_service = extra_service
+        """After each of its ticks the companion asks for its role once more at the same
+        clock reading (the lockstep runtime's wall-clock ticks between two SITL ticks)."""
         """The rover's arbiter part of each tick runs before its cmd_vel intake and its tick
         (RoverCore.arbiter_step: lockstep's RoverNode.arbiter_ahead), polls sent then."""
         self.wheels: list[tuple[float, float]] = []
@@ -76,6 +81,8 @@ class Pair:
             self.quad_roles.append((t, role))
             tag = self.roles.rover_command_tag(False)
             cmds = [tag] if tag is not None and role == roles.QUAD_LEADS else []
+            if self.extra_service:
+                self.roles.role(t, None)
         else:
             cmds = []
         self._queries = []
@@ -120,6 +127,27 @@ def test_arbiter_step_ahead_of_the_tick_makes_the_same_decisions(tmp_path):
     assert a.wheels == b.wheels and a.quad_roles == b.quad_roles
     assert (a.rover.accepted, a.rover.rejected) == (b.rover.accepted, b.rover.rejected)
     assert a.two_leaders == b.two_leaders == 0
+
+
+def test_a_second_service_at_the_same_clock_changes_nothing(tmp_path):
+    """The lockstep companion also ticks on the wall clock between two SITL ticks (its
+    watchdogs'), at the same autopilot clock reading. Such a tick must not move the arbiter
+    exchange on: it once sent the quad's release of a revoked lead a tick early, so the
+    rover's next poll was granted 0.12 s sooner -- in about one lockstep circle in 30-60, by
+    when the wall-clock tick fell. With ``ArbiterHost.service`` doing nothing at a clock
+    reading it has served, every role change, wheel command and verdict is the same tick for
+    tick, both ways through the swap (without that, the rover leads a poll earlier here)."""
+    # the swap at each phase of the rover's 0.1 s polls: one of them falls on a poll
+    for switch_s, ahead in itertools.product((3.0, 3.02, 3.04, 3.06, 3.08, 3.1), (False, True)):
+        text = SCHEDULE.replace("[3.0]", f"[{switch_s}, 6.0]")
+        a = Pair(tmp_path, text, ahead=ahead)
+        b = Pair(tmp_path, text, ahead=ahead, extra_service=True)
+        for pair in (a, b):
+            pair.run_until(7.0)
+        assert a.rover.role_changes == b.rover.role_changes
+        assert a.wheels == b.wheels and a.quad_roles == b.quad_roles
+        assert (a.rover.accepted, a.rover.rejected) == (b.rover.accepted, b.rover.rejected)
+        assert a.two_leaders == b.two_leaders == 0
 
 
 def first(changes, role, after=0.0):
