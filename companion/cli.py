@@ -82,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh", default=DEFAULT_ZENOH, metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to (the rover, a router or a bridge); '' "
                    "for none (then give --zenoh-connect or --zenoh-config)")
-    zenoh_config.add_zenoh_arguments(p, default_listen=DEFAULT_ZENOH_LISTEN)
+    zenoh_config.add_zenoh_arguments(p, default_listen=DEFAULT_ZENOH_LISTEN, thread_cpus=True)
     p.add_argument("--namespace", default="", help="the rover's ROS namespace")
     p.add_argument("--key-style", choices=("bridge", "rmw_zenoh"), default="bridge",
                    help="zenoh-bridge-ros2dds keys, or rmw_zenoh keys + attachment")

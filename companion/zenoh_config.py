@@ -181,11 +181,12 @@ def build_config(opts: ZenohOptions, default_listen: Sequence[str]) -> zenoh.Con
 # --- command-line flags ----------------------------------------------------------------------
 
 
-def add_zenoh_arguments(parser: Any, *, default_listen: str) -> None:
+def add_zenoh_arguments(parser: Any, *, default_listen: str, thread_cpus: bool = False) -> None:
     """Register the ``--zenoh-*`` flags on an argparse parser (or argument group).
 
     ``default_listen`` is shown in the help; it applies when neither ``--zenoh-listen`` nor
-    ``--zenoh-config`` is given (peer and router modes).
+    ``--zenoh-config`` is given (peer and router modes). ``thread_cpus``: also
+    ``--zenoh-cpus``, for a process whose loop applies it (the companion's, ``serve``'s).
     """
     parser.add_argument("--zenoh-mode", choices=MODES, default=None,
                         help="Zenoh session mode; None: peer, or the config file's")
@@ -206,6 +207,8 @@ def add_zenoh_arguments(parser: Any, *, default_listen: str) -> None:
                         help="Zenoh's LowLatency unicast transport (QoS off); it applies on a "
                         "link whose other end asks for it too; None: "
                         f"{'on' if DEFAULT_LOW_LATENCY else 'off'}, or the config file's")
+    if not thread_cpus:
+        return
     parser.add_argument("--zenoh-cpus", type=_cpus_arg, default=None, metavar="CPU[,CPU...]",
                         help="run the process's Zenoh threads (all but the main thread) on "
                         "these CPUs, from the loop's start "

@@ -80,7 +80,9 @@ which is only polling for that very message. The circle over sockets, 20 interle
 in three series (the worktree pinned with ``taskset``, then this code): paired ratio median
 1.020, mean 1.038, 14 of 20 faster (series medians 1.046, 0.999, 1.034) -- a small gain
 against this machine's noise, kept because it never costs the loop's own work anything.
-``--no-pin-cpus`` leaves the scheduler free (a machine with other work on those CPUs)."""
+Since then the Zenoh threads move to the other process's CPU at the loop's start
+(:data:`ZENOH_CPUS`: 1.050 more). ``--no-pin-cpus`` leaves the scheduler free (a machine
+with other work on those CPUs), and then leaves the Zenoh threads alone too."""
 
 
 ZENOH_CPUS = True

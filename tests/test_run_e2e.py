@@ -131,11 +131,16 @@ def test_the_zenoh_cpus_flag_refuses_garbage_with_a_clear_error():
     from companion import zenoh_config
 
     p = argparse.ArgumentParser()
-    zenoh_config.add_zenoh_arguments(p, default_listen="tcp/127.0.0.1:0")
+    zenoh_config.add_zenoh_arguments(p, default_listen="tcp/127.0.0.1:0", thread_cpus=True)
     assert p.parse_args(["--zenoh-cpus", "0,1"]).zenoh_cpus == {0, 1}
     assert p.parse_args([]).zenoh_cpus is None
     with pytest.raises(SystemExit):
         p.parse_args(["--zenoh-cpus", "one"])
+    # a process without a loop that applies it (the operator's command, the router) has none
+    q = argparse.ArgumentParser()
+    zenoh_config.add_zenoh_arguments(q, default_listen="tcp/127.0.0.1:0")
+    with pytest.raises(SystemExit):
+        q.parse_args(["--zenoh-cpus", "1"])
 
 
 @pytest.mark.timeout(60)

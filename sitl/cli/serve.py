@@ -108,7 +108,7 @@ def add_parser(sub: Any) -> None:
                     "job's figures read it there, the companion never does)")
     from companion import zenoh_config
     from sitl.cli.rover import DEFAULT_LISTEN
-    zenoh_config.add_zenoh_arguments(rv, default_listen=DEFAULT_LISTEN)
+    zenoh_config.add_zenoh_arguments(rv, default_listen=DEFAULT_LISTEN, thread_cpus=True)
     p.add_argument("--log-level", default="INFO", help="logging level")
     p.set_defaults(func=run)
 
