@@ -70,8 +70,12 @@ def pin_other_threads(cpus: Set[int] | None) -> int:
         try:
             os.sched_setaffinity(tid, cpus)
             moved += 1
-        except OSError as e:   # gone, or a CPU not ours: that thread stays where it was
-            log.warning("event=pin_thread_failed tid=%d cpus=%s error=%r", tid, sorted(cpus), e)
+        except ProcessLookupError:   # the thread ended meanwhile
+            continue
+        except OSError as e:   # CPUs this process may not use: every thread stays where it was
+            log.warning("event=pin_threads_failed cpus=%s error=%r (threads left where they "
+                        "were)", sorted(cpus), e)
+            return moved
     log.info("event=pin_threads cpus=%s threads=%d main_thread_cpus=%s", sorted(cpus), moved,
              sorted(os.sched_getaffinity(0)))
     return moved

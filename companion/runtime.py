@@ -90,15 +90,15 @@ class RuntimeConfig:
     rate_hz: float = 50.0
     lockstep: bool = False
     lockstep_spin_s: float = 0.003
-    zenoh_cpus: frozenset[int] | None = None
-    """The CPUs for the process's other threads -- Zenoh's -- from the loop's start
-    (``--zenoh-cpus``, :func:`companion.lockstep.pin_other_threads`); None: left alone."""
     """Lockstep: poll the MAVLink socket this long [s] for the next tick's telemetry before
     sleeping in ``select`` (``--lockstep-spin``; 0: sleep at once). Waking from a sleep costs
     a wake-up and a cold CPU every tick: the core step measures 95 µs back to back, 294 µs
     with a 2.5 ms sleep between steps, 130 µs with a 2.5 ms busy wait. The loop over sockets
     (SITL spinning too): 9.3-9.9x real time without, 12.8-14.8x with 3 ms
     (sitl/mavlink_serve.py LOCKSTEP_SPIN_S has the runs). Never at a fixed rate."""
+    zenoh_cpus: frozenset[int] | None = None
+    """The CPUs for the process's other threads -- Zenoh's -- from the loop's start
+    (``--zenoh-cpus``, :func:`companion.lockstep.pin_other_threads`); None: left alone."""
     duration_s: float | None = None
     """Stop after this much of the autopilot's clock since start [s] (None: the mission's end
     or a signal)."""

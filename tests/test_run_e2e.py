@@ -177,3 +177,28 @@ def test_pin_other_threads_moves_every_thread_but_the_callers():
     first, second = res.stdout.splitlines()[:2]
     assert first == f"1 [{main_cpu}] [{other}] [{other}]"
     assert second == "0"
+
+
+@pytest.mark.timeout(60)
+def test_pin_other_threads_to_cpus_not_ours_says_so_once_and_carries_on(caplog):
+    """A CPU this process may not use (``--zenoh-cpus 4096``): one warning, nothing moved,
+    no exception -- the loop runs with its threads where they were."""
+    import os
+    import threading
+
+    from companion.lockstep import pin_other_threads
+
+    if not hasattr(os, "sched_setaffinity"):
+        pytest.skip("needs Linux")
+    go = threading.Event()
+    t = threading.Thread(target=go.wait)
+    t.start()
+    try:
+        before = os.sched_getaffinity(t.native_id)
+        with caplog.at_level("WARNING", logger="skyleash.lockstep"):
+            assert pin_other_threads({4096}) == 0
+        assert os.sched_getaffinity(t.native_id) == before
+        assert sum("pin_threads_failed" in r.getMessage() for r in caplog.records) == 1
+    finally:
+        go.set()
+        t.join()
