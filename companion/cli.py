@@ -103,6 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--takeoff", type=positive_number, default=None, metavar="ALT",
                    help="arm and take off to ALT m above home when landed; without it the "
                    "companion only joins a quad that is already flying")
+    p.add_argument("--takeoff-not-before", type=non_negative_number, default=None,
+                   metavar="S", help="with --takeoff: not before S s of the autopilot's clock "
+                   "(skyleash-sitl run: 2, so that its first command goes out in lockstep); "
+                   "None: as soon as the position is valid and the rover alive")
     p.add_argument("--land", action="store_true",
                    help="at the mission's end land (NAV_LAND; the autopilot disarms on "
                    "touchdown) and exit on the ground, instead of leaving the quad in its hold "
@@ -207,7 +211,8 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     except (ValueError, ParameterError, LocalProtocolError) as e:
         parser.exit(2, f"skyleash-companion: error: {e}\n")
     ap = args.autopilot
-    sup_cfg = SupervisorConfig(takeoff_alt_m=args.takeoff, land_at_end=args.land)
+    sup_cfg = SupervisorConfig(takeoff_alt_m=args.takeoff, land_at_end=args.land,
+                               takeoff_not_before_s=args.takeoff_not_before)
     record = open(args.record, "wb") if args.record else None
     mav = MavlinkLink(url, autopilot=ap, sysid=args.sysid, target_system=args.target_system,
                       rate_hz=args.rate, hold_mode=args.hold_mode, record=record,

@@ -475,6 +475,16 @@ class Runtime:
             self._send_quad(self._takeoff_sp, now)
         elif d.quad is sv.QuadOut.HOLD_POSITION and send_quad and self._hold_sp is not None:
             self._send_quad(self._hold_sp, now)
+        elif self.cfg.lockstep and send_quad and d.state is sv.State.WAIT_POSITION:
+            # lockstep: answer every tick from the first position on -- where the quad is,
+            # which an autopilot outside its offboard/guided mode ignores -- so that the SITL
+            # engages lockstep before the first command (the takeoff waits for it:
+            # SupervisorConfig.takeoff_not_before_s); else a command sent in the real-time
+            # start-up is taken in at the tick it was sent for or the next, by a race
+            pose = self._enu_pose()
+            if pose is not None:
+                self._send_quad(np.array([pose[0], pose[1], pose[2], 0.0, 0.0, 0.0, pose[3]]),
+                                now)
         if d.rover is sv.RoverOut.ZERO:
             self._publish_rover(0.0, 0.0, zero=True)
 

@@ -174,6 +174,10 @@ class SupervisorConfig:
     """Take off to this altitude above home [m] when landed; None: only join a flying quad."""
     takeoff_reached_m: float = 0.3
     """TAKEOFF is done within this of the altitude [m]."""
+    takeoff_not_before_s: float | None = None
+    """WAIT_POSITION → TAKEOFF not before this time of the autopilot's clock [s]
+    (``--takeoff-not-before``); None: as soon as ready. ``skyleash-sitl run`` sets it so that
+    the first command goes out once lockstep is engaged (``sitl.run.TAKEOFF_NOT_BEFORE_S``)."""
     takeoff_timeout_s: float = 40.0
     quad_telemetry_timeout_s: float = 0.5
     """ATTITUDE / LOCAL_POSITION_NED older than this: quad link lost [s]."""
@@ -367,7 +371,8 @@ class Supervisor:
         if st is S.WAIT_POSITION and quad_ok and rover_ok:
             if o.in_air:
                 return E.READY_IN_AIR, "position valid, rover alive, quad in the air"
-            if c.takeoff_alt_m is not None:
+            if c.takeoff_alt_m is not None and (c.takeoff_not_before_s is None
+                                                or vt >= c.takeoff_not_before_s - 1e-9):
                 return E.READY_ON_GROUND, "position valid, rover alive, quad on the ground"
         if st is S.TAKEOFF:
             if age > c.takeoff_timeout_s:

@@ -65,6 +65,15 @@ def _free_port(kind: int) -> int:
         return int(s.getsockname()[1])
 
 
+TAKEOFF_NOT_BEFORE_S = 2.0
+"""The companion's takeoff not before this time of the autopilot's clock [s] (its
+``--takeoff-not-before``). Until the first answered tick the SITL runs in real time, and a
+command sent then is taken in at the tick it was sent for or the next, by a race: the
+companion, which came up at ~1 s and armed at once, took off a tick late in 4 runs of 30
+(RMS 0.12594792 instead of 0.12594449 m). In lockstep it answers every tick from its first
+position on, so by 2 s lockstep is engaged and the takeoff starts at the same tick in every
+run (a companion up later than that takes off at once, as before)."""
+
 LOW_LATENCY = ("--zenoh-low-latency", "on")
 """Both processes of the main job on Zenoh's LowLatency transport: the only Zenoh peers of the
 run are these two (``companion.zenoh_config.DEFAULT_LOW_LATENCY`` says what it gains, and why
@@ -205,6 +214,7 @@ def _commands(plan: RunPlan, sc: scenario.Scenario,
     companion = ["-m", "companion", "--mavlink", comp_ep, "--zenoh", f"tcp/127.0.0.1:{zport}",
                  "--zenoh-listen", "tcp/127.0.0.1:0", "--scenario", plan.scenario_path,
                  "--params", str(params), "--takeoff", repr(sc.quad_altitude_m),
+                 "--takeoff-not-before", repr(TAKEOFF_NOT_BEFORE_S),
                  "--origin", f"{q0[0]!r},{q0[1]!r}",
                  *(("--lockstep",) if (not plan.realtime if plan.companion_lockstep is None
                                        else plan.companion_lockstep) else ()),
@@ -391,8 +401,8 @@ def run_end_to_end(name_or_path: str, out: Path, *, autopilot: str = "px4",
     # in real time the SITL's clock runs from its start: give it its first ticks (the world
     # kernel's first call loads its compiled code, ≈ 1 s) before the companion connects, or
     # that gap is a telemetry loss (a hold) in the middle of the takeoff. Lockstep keeps 0.5 s:
-    # the in-process twin's pre-roll assumes control at ≈ 6.2 s of simulated time, and the
-    # SITL freewheels until the first answer
+    # the SITL freewheels until the first answer, and the companion, up by ≈ 1 s of simulated
+    # time, answers from then on and takes off at TAKEOFF_NOT_BEFORE_S
     settle_s = 2.5 if realtime else 0.5
     proxy = None
     cpus = pin_plan(pin_cpus)

@@ -127,6 +127,23 @@ def test_takeoff_to_active_on_a_manual_clock():
                                                 S.ACTIVE]
 
 
+def test_takeoff_not_before_waits_on_the_autopilot_clock():
+    """``takeoff_not_before_s``: ready on the ground, the supervisor stays in WAIT_POSITION
+    until the autopilot's clock reaches it, then takes off as without; a quad already in the
+    air is joined at once."""
+    f = Flight(takeoff_alt_m=6.2, takeoff_not_before_s=1.0)
+    f.step()                                          # CONNECTING -> WAIT_POSITION
+    while f.t + 0.02 < 1.0 - 1e-9:                  # up to 0.98 s: ready, but too early
+        d = f.step()
+        assert d.state is S.WAIT_POSITION and not d.commands and d.quad is sv.QuadOut.NOTHING
+    d = f.step()                                      # 1.0 s
+    assert d.state is S.TAKEOFF and d.commands == (sv.Intent.ARM,)
+    assert abs(f.sup.history[-1].t_s - 1.0) < 1e-9
+    g = Flight(takeoff_alt_m=6.2, takeoff_not_before_s=1.0)
+    g.step()
+    assert g.step(in_air=True, altitude_m=3.0).state is S.STREAMING
+
+
 def test_no_takeoff_without_altitude_waits_on_ground_and_joins_in_air():
     f = Flight()
     f.step()

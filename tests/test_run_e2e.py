@@ -16,7 +16,7 @@ from rosbags.highlevel import AnyReader
 from companion import scenario
 from sitl import experiments, loop
 from sitl.__main__ import main
-from sitl.run import DEFAULT_MISSION_START_S
+from sitl.run import DEFAULT_MISSION_START_S, TAKEOFF_NOT_BEFORE_S
 
 pytestmark = pytest.mark.e2e
 ACTIVE = re.compile(r"to=ACTIVE cause=\w+ reason='[^']*' t_wall=[\d.]+ t_vehicle=([\d.]+)")
@@ -25,10 +25,10 @@ ACTIVE = re.compile(r"to=ACTIVE cause=\w+ reason='[^']*' t_wall=[\d.]+ t_vehicle
 @functools.cache
 def in_process(pre_roll_s: float) -> dict:
     """The in-process twin, holding the mission start as long as the socket run did between
-    taking control and mission time 0 (``pre_roll_s``: PX4 takes control ≈ 6.2 s of
-    simulated time after boot, the ArduPilot personality ≈ 3.5 s, each a second later when
-    the companion comes up a HEARTBEAT later). The in-process RMS depends on it: 0.12489 m
-    at 18.80 s, 0.12444 m at 21.52 s."""
+    taking control and mission time 0 (``pre_roll_s``: PX4 takes control ≈ 7.2 s of
+    simulated time after boot, the ArduPilot personality ≈ 4.5 s, the takeoff starting at
+    ``TAKEOFF_NOT_BEFORE_S``, later when the companion comes up after it). The in-process
+    RMS depends on it: 0.12489 m at 18.80 s, 0.12444 m at 21.52 s."""
     sc = scenario.load("circle")
     wp, cp = experiments.configure(sc, {}, "with_velocity_estimation")
     r = loop.run(sc, wp, cp, pre_roll_s=pre_roll_s)
@@ -54,10 +54,10 @@ def test_run_circle_over_sockets_matches_in_process(tmp_path, autopilot, capsys)
           f"{m['sync_index']:.4f} vs {twin['sync_index']:.4f}; handover jump "
           f"{m['handover_jump_m']} m; wall {doc['wall_time_s']:.0f} s; companion compute "
           f"{doc.get('companion_compute_us')}")
-    # measured 0.8 % (PX4), 1.4 % (ArduPilot; 1.8 % against PX4's pre-roll): what is left is
-    # the arbiter's handover (the rover leads 0.14 s after the scheduled switch, its poll
-    # phase set in the start-up; 1.4 % for PX4 when it leads 0.02 s after) against the
-    # in-process instant one, and the personalities' setpoint handling
+    # measured 0.8 % (PX4), 1.6 % (ArduPilot; 1.4 % before the takeoff waited for lockstep,
+    # at 1.0 s instead of 2.0 s): what is left is the arbiter's handover (the rover leads
+    # 0.14 s after the scheduled switch: the revoke, the release, the rover's next poll)
+    # against the in-process instant one, and the personalities' setpoint handling
     assert rel < 0.02
     assert abs(m["sync_index"] - twin["sync_index"]) < 0.01
     assert m["role_switches"] == 1 and max(m["handover_jump_m"]) < 0.05
@@ -71,6 +71,14 @@ def test_run_circle_over_sockets_matches_in_process(tmp_path, autopilot, capsys)
     serve_log = (out / "serve.log").read_text()
     assert -1 < serve_log.find("event=world_kernel") < serve_log.find("serving ")
     assert "cause=QUAD_LINK_LOST" not in companion_log
+    # lockstep engaged before the first command: the companion answered every tick from its
+    # first position on, and took off at TAKEOFF_NOT_BEFORE_S of the autopilot's clock (a
+    # companion up later than that -- a cold start -- takes off at once)
+    engaged = re.search(r"client answered tick t=([\d.]+) s; lockstep engaged", serve_log)
+    ready = re.search(r"cause=READY_ON_GROUND .*?t_vehicle=([\d.]+)", companion_log)
+    assert engaged and ready, (engaged, ready)
+    if float(engaged.group(1)) < TAKEOFF_NOT_BEFORE_S:
+        assert abs(float(ready.group(1)) - TAKEOFF_NOT_BEFORE_S) < 1e-6
     for name in ("quad.tlog", "companion.tlog"):
         assert (out / name).stat().st_size > 100_000
     assert "sockets" in (out / "report.md").read_text()
