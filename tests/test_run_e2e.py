@@ -93,6 +93,34 @@ def test_run_circle_over_sockets_matches_in_process(tmp_path, autopilot, capsys)
         assert bag.message_count > 5000
 
 
+@pytest.mark.timeout(400)
+def test_lockstep_runs_are_the_same_to_the_last_bit(tmp_path, capsys):
+    """Two circle runs over sockets in lockstep give the same metrics, bit for bit: nothing
+    in simulated time depends on the wall clock. It took two fixes (docs/sitl-mavlink.md,
+    Determinism): the arbiter exchange not moved on by the companion's wall-clock ticks
+    (ArbiterHost.service), and the takeoff in lockstep (TAKEOFF_NOT_BEFORE_S); before them,
+    about one run in 7 differed (0.12665 m at the handover, 0.12594792 m at the takeoff,
+    against 0.12594449 m). A companion up only after TAKEOFF_NOT_BEFORE_S (a cold start of
+    the machine) takes off in the real-time start-up, as it must: then there is nothing to
+    compare."""
+    docs, logs = [], []
+    for i in range(2):
+        out = tmp_path / f"run{i}"
+        assert main(["run", "circle", "--out", str(out), "--no-figures"]) == 0
+        docs.append(json.loads((out / "metrics.json").read_text()))
+        logs.append((out / "serve.log").read_text())
+    for log in logs:
+        engaged = re.search(r"client answered tick t=([\d.]+) s; lockstep engaged", log)
+        assert engaged
+        if float(engaged.group(1)) >= TAKEOFF_NOT_BEFORE_S:
+            pytest.skip(f"a companion up at {engaged.group(1)} s took off before lockstep")
+    a, b = (d["variants"]["with_velocity_estimation"] for d in docs)
+    for key in ("rms_m", "sync_index", "circular_variance", "handover_jump_m"):
+        if key in a:
+            assert a[key] == b[key], (key, a[key], b[key])
+    assert a == {k: b[k] for k in a}
+
+
 def test_pin_plan_takes_the_first_two_cpus_or_none(monkeypatch):
     from sitl import run
 
