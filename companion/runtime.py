@@ -254,6 +254,14 @@ class Runtime:
         yaw = frames.yaw_ned_to_enu(self.mav.cache.attitude.rpy_ned_frd_rad[2])
         return np.array([p[0], p[1], p[2], yaw])
 
+    def _hold_here(self) -> np.ndarray | None:
+        """A setpoint row [x y z vx vy vz yaw] ENU holding the quad where it is now (zero
+        velocity), or None while its pose is unknown."""
+        pose = self._enu_pose()
+        if pose is None:
+            return None
+        return np.array([pose[0], pose[1], pose[2], 0.0, 0.0, 0.0, pose[3]])
+
     def _enu_position(self) -> tuple[float, float, float] | None:
         """The quad's current position ENU (scenario frame) [m], or None."""
         c = self.mav.cache
@@ -414,8 +422,9 @@ class Runtime:
                                          self.cfg.origin_enu_m[2] + self.cfg.takeoff_alt_m,
                                          0, 0, 0, pose[3]])
         if t.dst in (sv.State.STREAMING, sv.State.HOLD):
-            if pose is not None and (t.dst is sv.State.STREAMING or self.sup.quad_ok(obs)):
-                self._hold_sp = np.array([pose[0], pose[1], pose[2], 0, 0, 0, pose[3]])
+            here = self._hold_here()
+            if here is not None and (t.dst is sv.State.STREAMING or self.sup.quad_ok(obs)):
+                self._hold_sp = here
             # else: keep the last hold point (the link is down, nothing reaches it anyway)
         if t.dst is sv.State.ACTIVE:
             self.core.reset()   # the ESO and the admittance start from where the pair is
@@ -481,10 +490,9 @@ class Runtime:
             # engages lockstep before the first command (the takeoff waits for it:
             # SupervisorConfig.takeoff_not_before_s); else a command sent in the real-time
             # start-up is taken in at the tick it was sent for or the next, by a race
-            pose = self._enu_pose()
-            if pose is not None:
-                self._send_quad(np.array([pose[0], pose[1], pose[2], 0.0, 0.0, 0.0, pose[3]]),
-                                now)
+            here = self._hold_here()
+            if here is not None:
+                self._send_quad(here, now)
         if d.rover is sv.RoverOut.ZERO:
             self._publish_rover(0.0, 0.0, zero=True)
 
@@ -520,8 +528,7 @@ class Runtime:
             assert hold is not None
             hold[3:6] = 0.0
         else:
-            pose = self._enu_pose()
-            hold = None if pose is None else np.array([*pose[:3], 0.0, 0.0, 0.0, pose[3]])
+            hold = self._hold_here()
         if hold is not None and not np.all(np.isfinite(hold)):
             hold = None
         n = self.sp_refusals.refuse(r, now)

@@ -267,7 +267,7 @@ def _serve(args: argparse.Namespace, host: Any, ap: Any, endpoints: Any, record:
                     record=record, tickers=tickers, late_tickers=late_tickers, awaiting=awaiting,
                     answered_first=answered_first,
                     preparers=preparers, signing=args.signing,
-                    zenoh_cpus=getattr(args, "zenoh_cpus", None))
+                    zenoh_cpus=args.zenoh_cpus)
     try:
         server.open()
     except OSError as e:
