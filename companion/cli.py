@@ -263,6 +263,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                      RuntimeConfig(rate_hz=args.rate, lockstep=args.lockstep,
                                    lockstep_spin_s=args.lockstep_spin / 1000.0,
                                    zenoh_cpus=args.zenoh_cpus,
+                                   zenoh_thread_policy=args.zenoh_thread_policy,
                                    duration_s=args.duration, takeoff_alt_m=args.takeoff,
                                    origin_enu_m=args.origin,
                                    mission_start_s=args.mission_start,

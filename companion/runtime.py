@@ -43,7 +43,7 @@ from companion import supervisor as sv
 from companion.core import core as cc
 from companion.core import eso, roles
 from companion.core.telemetry import RoverOdometry
-from companion.lockstep import freeze_startup_heap, pin_other_threads, select_spinning
+from companion.lockstep import WaitBudget, freeze_startup_heap, pin_other_threads, select_spinning
 from companion.mavlink_link import MavlinkLink, control_mode_name, takeoff_steps
 from companion.mavlink_state import (
     LANDED_STATE_IN_AIR,
@@ -99,6 +99,9 @@ class RuntimeConfig:
     zenoh_cpus: frozenset[int] | None = None
     """The CPUs for the process's other threads -- Zenoh's -- from the loop's start
     (``--zenoh-cpus``, :func:`companion.lockstep.pin_other_threads`); None: left alone."""
+    zenoh_thread_policy: str | None = None
+    """Their scheduling policy from the loop's start (``--zenoh-thread-policy``: other, batch
+    or idle; :func:`companion.lockstep.pin_other_threads`); None: left alone."""
     duration_s: float | None = None
     """Stop after this much of the autopilot's clock since start [s] (None: the mission's end
     or a signal)."""
@@ -601,15 +604,16 @@ class Runtime:
         SITL's ``--rover-clock sim``, its default there), so it is the sample stamped at the
         ATTITUDE's time. The SITL publishes it a tick ahead (``RoverNode.early_odometry``), so
         it is normally here already; else it is waited for over Zenoh, the slower path (at
-        most :data:`LOCKSTEP_ODOM_WAIT_S` of wall time). Only while the pairing works: after
+        most :data:`LOCKSTEP_ODOM_WAIT_S` of wall time that this process ran:
+        :class:`companion.lockstep.WaitBudget`). Only while the pairing works: after
         one miss (a stalled link, a rover on another clock) the next ticks do not wait, until
         a stamp matches again. A missed tick takes the newest sample not after it (the next
         tick's may be in already), or on another clock the newest."""
         target = time_boot_ms * 1_000_000
         hit = self.rover.at_stamp(target, LOCKSTEP_ODOM_MATCH_NS)
         if hit is None and self._odom_each_tick and self.rover.odom is not None:
-            deadline = time.monotonic() + LOCKSTEP_ODOM_WAIT_S
-            while hit is None and time.monotonic() < deadline:
+            budget = WaitBudget(LOCKSTEP_ODOM_WAIT_S)   # a pause of the machine not counted
+            while hit is None and budget.left() > 0.0:
                 os.sched_yield()   # Zenoh's receive thread delivers it on this core too
                 self.rover.poll(self.clock())
                 hit = self.rover.at_stamp(target, LOCKSTEP_ODOM_MATCH_NS)
@@ -641,7 +645,7 @@ class Runtime:
         """Until STOPPED (signal, duration, mission end) and the grace period; returns 0."""
         period = 1.0 / self.cfg.rate_hz
         freeze_startup_heap()
-        pin_other_threads(self.cfg.zenoh_cpus)
+        pin_other_threads(self.cfg.zenoh_cpus, self.cfg.zenoh_thread_policy)
         sel = selectors.DefaultSelector()
         registered: int | None = None
         next_tick = self.clock()

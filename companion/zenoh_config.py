@@ -186,7 +186,8 @@ def add_zenoh_arguments(parser: Any, *, default_listen: str, thread_cpus: bool =
 
     ``default_listen`` is shown in the help; it applies when neither ``--zenoh-listen`` nor
     ``--zenoh-config`` is given (peer and router modes). ``thread_cpus``: also
-    ``--zenoh-cpus``, for a process whose loop applies it (the companion's, ``serve``'s).
+    ``--zenoh-cpus`` and ``--zenoh-thread-policy``, for a process whose loop applies them (the
+    companion's, ``serve``'s).
     """
     parser.add_argument("--zenoh-mode", choices=MODES, default=None,
                         help="Zenoh session mode; None: peer, or the config file's")
@@ -213,6 +214,11 @@ def add_zenoh_arguments(parser: Any, *, default_listen: str, thread_cpus: bool =
                         help="run the process's Zenoh threads (all but the main thread) on "
                         "these CPUs, from the loop's start "
                         "(companion.lockstep.pin_other_threads); None: where they started")
+    from companion.lockstep import THREAD_POLICIES
+    parser.add_argument("--zenoh-thread-policy", choices=THREAD_POLICIES, default=None,
+                        help="Linux scheduling policy of those threads from the loop's start "
+                        "(idle: they run only while the main thread waits -- for a loop that "
+                        "waits for a peer every tick, as in lockstep); None: as they started")
 
 
 def _cpus_arg(text: str) -> frozenset[int]:

@@ -42,7 +42,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, BinaryIO
 
-from companion.lockstep import freeze_startup_heap, pin_other_threads, select_spinning
+from companion.lockstep import WaitBudget, freeze_startup_heap, pin_other_threads, select_spinning
 from protocols import gate
 from protocols.mavlink import urls
 from protocols.mavlink.codec import Codec, Frame
@@ -299,7 +299,8 @@ class Server:
                  answered_first: Sequence[Callable[[], int]] = (),
                  preparers: Sequence[Callable[[float], object]] = (),
                  signing: LinkSigning | None = None,
-                 zenoh_cpus: frozenset[int] | None = None) -> None:
+                 zenoh_cpus: frozenset[int] | None = None,
+                 zenoh_thread_policy: str | None = None) -> None:
         if speedup <= 0:
             raise ValueError("speedup must be > 0")
         self.host, self.ap = host, autopilot
@@ -321,6 +322,8 @@ class Server:
         self.zenoh_cpus = zenoh_cpus
         """The CPUs for the process's other threads -- the rover node's Zenoh -- from the
         loop's start (``--zenoh-cpus``, :func:`companion.lockstep.pin_other_threads`)."""
+        self.zenoh_thread_policy = zenoh_thread_policy
+        """Their scheduling policy from the loop's start (``--zenoh-thread-policy``)."""
         self.signing = signing
         """MAVLink 2 signing on every link (None: off): out signed, in checked first."""
         self._codec = Codec(autopilot.sysid, autopilot.compid)
@@ -466,7 +469,8 @@ class Server:
         self._await(self._awaiting)
 
     def _await(self, awaiting: Sequence[Callable[[], int]]) -> None:
-        """Wait (at most :data:`LOCKSTEP_REPLY_WAIT_S` of wall time) until each of
+        """Wait (at most :data:`LOCKSTEP_REPLY_WAIT_S` of wall time that this process ran:
+        :class:`companion.lockstep.WaitBudget`) until each of
         ``awaiting`` reports 0: polling, yielding the CPU at each poll (``os.sched_yield``:
         Zenoh's threads, which deliver what is awaited, go first) for the first
         ``lockstep_spin_s``, then in 50 µs sleeps. A sleep is no short wait: ``time.sleep``
@@ -477,10 +481,10 @@ class Server:
             return
         self.stats.zenoh_waits += 1
         now = time.monotonic()
-        until, spin_until = now + LOCKSTEP_REPLY_WAIT_S, now + self.lockstep_spin_s
+        budget, spin_until = WaitBudget(LOCKSTEP_REPLY_WAIT_S), now + self.lockstep_spin_s
         while any(w() > 0 for w in waiting):
             now = time.monotonic()
-            if now >= until:
+            if budget.left() <= 0.0:   # a pause of the machine is not counted
                 self.stats.zenoh_wait_timeouts += 1
                 log.info("lockstep: waited %.0f ms for Zenoh at t=%.3f s in vain (%s)",
                           LOCKSTEP_REPLY_WAIT_S * 1e3, self.t_s,
@@ -521,7 +525,7 @@ class Server:
         for s in old:
             signal.signal(s, lambda *_: self.stop())
         freeze_startup_heap()
-        pin_other_threads(self.zenoh_cpus)
+        pin_other_threads(self.zenoh_cpus, self.zenoh_thread_policy)
         wall0 = time.monotonic()
         sim0 = self.t_s
         status = ExitStatus.INTERRUPTED

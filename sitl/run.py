@@ -89,21 +89,31 @@ which is only polling for that very message. The circle over sockets, 20 interle
 in three series (the worktree pinned with ``taskset``, then this code): paired ratio median
 1.020, mean 1.038, 14 of 20 faster (series medians 1.046, 0.999, 1.034) -- a small gain
 against this machine's noise, kept because it never costs the loop's own work anything.
-Since then the Zenoh threads move to the other process's CPU at the loop's start
-(:data:`ZENOH_CPUS`: 1.050 more). ``--no-pin-cpus`` leaves the scheduler free (a machine
+Since then the Zenoh threads run at ``idle`` policy from the loop's start
+(:data:`ZENOH_THREADS`: 1.143 more). ``--no-pin-cpus`` leaves the scheduler free (a machine
 with other work on those CPUs), and then leaves the Zenoh threads alone too."""
 
 
-ZENOH_CPUS = True
-"""With :data:`PIN_CPUS`: from its loop's start, each process's Zenoh threads run on the
-*other* process's CPU (``--zenoh-cpus``, :func:`companion.lockstep.pin_other_threads`), its
-main thread staying on its own. A message one process sends then wakes the receiver's Zenoh
-thread on the sender's CPU, whose main thread is about to wait for the answer anyway, instead
-of on the receiver's own, where it preempted the very thread about to need that message
-(their Zenoh threads use ~10 ms of CPU a run in all: the cost was the preemption, not the
-work). The circle over sockets, 8 interleaved pairs against the commit before: paired ratio
-median 1.050, mean 1.066, 8 of 8 faster; moving the threads to both CPUs instead was slower
-than leaving them pinned (6 of 6)."""
+ZENOH_THREADS = "idle"
+"""With :data:`PIN_CPUS`: from its loop's start, each process's Zenoh threads -- on its own CPU,
+beside its main thread -- run at this Linux scheduling policy (``--zenoh-thread-policy``,
+:func:`companion.lockstep.pin_other_threads`; None: left as they started). At ``idle`` they
+never preempt the main thread: a message that comes while it computes is taken in when it
+next waits -- a lockstep loop waits for its peer every tick, yielding the CPU at once -- and
+it only needs a message when it waits for one. What each placement gave, the circle over
+sockets in interleaved series against the commit before (session 10, 2026-12-15):
+
+- own CPU, ``idle`` (this): paired ratio median 1.143, 8 of 10 faster, against the threads on
+  the other process's CPU (below); 29 of 41 faster over four series (medians 1.051, 1.117,
+  0.984, 1.065, 1.143) on a machine whose speed swung by a third meanwhile;
+- own CPU, ``batch`` (no wake-up preemption, a fair share): 1.099, 6 of 10;
+- the other process's CPU, at normal policy (``--zenoh-cpus``, session 9 to here: 1.050
+  against the threads left beside their main thread at normal policy, 8 of 8);
+- the other process's CPU, ``idle``: 0.887, 1 of 5 faster.
+
+Each placement ran the circle to the same RMS to the last bit. ``idle`` starves the threads
+while other work has the CPU, so it is for this loop only, pinned: a real companion leaves them
+alone."""
 
 
 def pin_plan(enabled: bool = PIN_CPUS) -> tuple[int, int] | None:
@@ -457,9 +467,9 @@ def _run_processes(serve_cmd: list[str], comp_cmd: list[str], out: Path, timeout
                    settle_s: float = 0.5, cpus: tuple[int, int] | None = None) -> float:
     wall0 = last_line = time.monotonic()
     clog, slog = out / "companion.log", out / "serve.log"
-    if cpus is not None and ZENOH_CPUS:   # each one's Zenoh threads on the other's CPU
-        serve_cmd = [*serve_cmd, "--zenoh-cpus", str(cpus[1])]
-        comp_cmd = [*comp_cmd, "--zenoh-cpus", str(cpus[0])]
+    if cpus is not None and ZENOH_THREADS is not None:   # beside the main thread, at a policy
+        serve_cmd = [*serve_cmd, "--zenoh-thread-policy", ZENOH_THREADS]
+        comp_cmd = [*comp_cmd, "--zenoh-thread-policy", ZENOH_THREADS]
     with _process(serve_cmd, slog, None if cpus is None else cpus[0]) as sp:
         time.sleep(settle_s)
         with _process(comp_cmd, clog, None if cpus is None else cpus[1]) as cp:

@@ -752,3 +752,34 @@ def test_freeze_startup_heap_moves_the_live_objects_out_of_the_collectors_reach(
         assert gc.get_freeze_count() > before
     finally:
         gc.unfreeze()
+
+
+def test_a_wait_budget_counts_only_the_time_the_process_ran():
+    """``WaitBudget``: polls a few ms apart spend it; a gap longer than ``gap_s`` between
+    two polls (the machine paused) is not counted; whatever the pauses, it is spent after
+    ``max_wall_s`` of wall time."""
+    from companion.lockstep import WaitBudget
+
+    t = [100.0]
+
+    def poll(b: WaitBudget, dt: float) -> float:
+        t[0] += dt
+        return b.left()
+
+    b = WaitBudget(0.010, gap_s=0.002, max_wall_s=0.5, clock=lambda: t[0])
+    for _ in range(5):   # 5 ms of polling, 1 ms apart
+        assert poll(b, 0.001) > 0.0
+    assert poll(b, 0.130) == pytest.approx(0.005)   # a 130 ms pause: not counted
+    assert b.paused_s == pytest.approx(0.130)
+    assert poll(b, 0.0015) == pytest.approx(0.0035)   # counted again
+    assert poll(b, 0.0015) == pytest.approx(0.0020)
+    assert poll(b, 0.0015) == pytest.approx(0.0005)
+    assert poll(b, 0.0015) < 0.0   # spent: 10 ms of polling in all
+    # pauses without end: spent at max_wall_s all the same
+    h = WaitBudget(0.010, gap_s=0.002, max_wall_s=0.5, clock=lambda: t[0])
+    spent_at = None
+    for k in range(1, 40):
+        if poll(h, 0.11) <= 0.0:
+            spent_at = k
+            break
+    assert spent_at == 5   # 5 pauses of 110 ms: past 0.5 s of wall time

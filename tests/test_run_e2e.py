@@ -5,9 +5,14 @@ from __future__ import annotations
 
 import functools
 import json
+import os
+import random
 import re
+import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -94,21 +99,78 @@ def test_run_circle_over_sockets_matches_in_process(tmp_path, autopilot, capsys)
 
 
 @pytest.mark.timeout(400)
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:   # gone meanwhile
+            continue
+        if int(text.rsplit(")", 1)[1].split()[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _pause_the_machine(out: Path, stop: threading.Event, paused: list[float]) -> None:
+    """Once lockstep is engaged, now and then stop both children of this process at once
+    (SIGSTOP), for 20-120 ms, then let them go on (SIGCONT) -- as this machine pauses every
+    process now and then for 27-130 ms (``tools/bench/stall_watch.py``); the lengths go to
+    ``paused``. At most 20 pauses."""
+    rng = random.Random(7)
+    log = out / "serve.log"
+    while not stop.is_set() and not (log.exists() and "lockstep engaged" in log.read_text()):
+        time.sleep(0.02)
+    while not stop.is_set() and len(paused) < 20:
+        time.sleep(rng.uniform(0.05, 0.25))
+        kids = _children(os.getpid())
+        if len(kids) < 2:
+            continue
+        pause = rng.uniform(0.02, 0.12)
+        try:
+            for k in kids:
+                os.kill(k, signal.SIGSTOP)
+            time.sleep(pause)
+        finally:
+            for k in kids:
+                try:
+                    os.kill(k, signal.SIGCONT)
+                except ProcessLookupError:
+                    pass
+        paused.append(pause)
+
+
 def test_lockstep_runs_are_the_same_to_the_last_bit(tmp_path, capsys):
-    """Two circle runs over sockets in lockstep give the same metrics, bit for bit: nothing
-    in simulated time depends on the wall clock. It took two fixes (docs/sitl-mavlink.md,
+    """Two circle runs over sockets in lockstep give the same metrics, bit for bit, the second
+    with the whole loop paused now and then (:func:`_pause_the_machine`): nothing in
+    simulated time depends on the wall clock. It took three fixes (docs/sitl-mavlink.md,
     Determinism): the arbiter exchange not moved on by the companion's wall-clock ticks
-    (ArbiterHost.service), and the takeoff in lockstep (TAKEOFF_NOT_BEFORE_S); before them,
-    about one run in 7 differed (0.12665 m at the handover, 0.12594792 m at the takeoff,
-    against 0.12594449 m). A companion up only after TAKEOFF_NOT_BEFORE_S (a cold start of
-    the machine) takes off in the real-time start-up, as it must: then there is nothing to
-    compare."""
+    (ArbiterHost.service), the takeoff in lockstep (TAKEOFF_NOT_BEFORE_S), and the bounded
+    waits for Zenoh not counting a pause (companion.lockstep.WaitBudget). Before the first
+    two, about one run in 7 differed (0.12665 m at the handover, 0.12594792 m at the
+    takeoff, against 0.12594449 m); before the third, 2 of 3 runs with 12 such pauses
+    (0.12612594 m and 0.12612574 m against 0.12612576 m: an odometry sample paired a tick
+    late, replies not waited for), and 2 of ~60 unpaused runs on a busy machine. A companion
+    up only after TAKEOFF_NOT_BEFORE_S (a cold start of the machine) takes off in the
+    real-time start-up, as it must: then there is nothing to compare."""
     docs, logs = [], []
+    paused: list[float] = []
     for i in range(2):
         out = tmp_path / f"run{i}"
-        assert main(["run", "circle", "--out", str(out), "--no-figures"]) == 0
+        stop = threading.Event()
+        pauser = threading.Thread(target=_pause_the_machine, args=(out, stop, paused),
+                                  daemon=True)
+        if i == 1:
+            pauser.start()
+        try:
+            assert main(["run", "circle", "--out", str(out), "--no-figures"]) == 0
+        finally:
+            stop.set()
+            if i == 1:
+                pauser.join(5)
         docs.append(json.loads((out / "metrics.json").read_text()))
         logs.append((out / "serve.log").read_text())
+    assert len(paused) >= 5, paused   # the loop was paused mid-run, several times
     for log in logs:
         engaged = re.search(r"client answered tick t=([\d.]+) s; lockstep engaged", log)
         assert engaged
@@ -177,6 +239,14 @@ def test_the_zenoh_cpus_flag_refuses_garbage_with_a_clear_error():
     zenoh_config.add_zenoh_arguments(q, default_listen="tcp/127.0.0.1:0")
     with pytest.raises(SystemExit):
         q.parse_args(["--zenoh-cpus", "1"])
+    # --zenoh-thread-policy: the same processes only, one of the named policies
+    assert p.parse_args(["--zenoh-thread-policy", "idle"]).zenoh_thread_policy == "idle"
+    assert p.parse_args([]).zenoh_thread_policy is None
+    for bad in ("fifo", "IDLE", ""):
+        with pytest.raises(SystemExit):
+            p.parse_args(["--zenoh-thread-policy", bad])
+    with pytest.raises(SystemExit):
+        q.parse_args(["--zenoh-thread-policy", "idle"])
 
 
 @pytest.mark.timeout(60)
@@ -213,6 +283,44 @@ def test_pin_other_threads_moves_every_thread_but_the_callers():
     first, second = res.stdout.splitlines()[:2]
     assert first == f"1 [{main_cpu}] [{other}] [{other}]"
     assert second == "0"
+
+
+@pytest.mark.timeout(60)
+def test_pin_other_threads_sets_the_policy_of_every_thread_but_the_callers():
+    """``pin_other_threads(None, "idle")`` (``--zenoh-thread-policy idle``, the main job's):
+    the threads already running get SCHED_IDLE, the calling thread keeps its policy, a thread
+    one of them starts afterwards inherits it, and their CPUs stay as they were. In a child
+    process; a policy that is not one of the three is refused before anything changes."""
+    import os
+
+    from companion.lockstep import pin_other_threads
+
+    if not hasattr(os, "sched_setscheduler"):
+        pytest.skip("needs Linux")
+    code = (
+        "import os, threading\n"
+        "from companion.lockstep import pin_other_threads\n"
+        "go, seen = threading.Event(), []\n"
+        "def worker():\n"
+        "    go.wait()\n"
+        "    seen.append(os.sched_getscheduler(0))\n"
+        "    t = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))\n"
+        "    t.start(); t.join()\n"
+        "    seen.append(sorted(os.sched_getaffinity(0)))\n"
+        "w = threading.Thread(target=worker); w.start()\n"
+        "n = pin_other_threads(None, 'idle')\n"
+        "go.set(); w.join()\n"
+        "print(n, os.sched_getscheduler(0) == os.SCHED_OTHER, seen[0] == os.SCHED_IDLE,\n"
+        "      seen[1] == os.SCHED_IDLE, seen[2] == sorted(os.sched_getaffinity(0)), flush=True)\n")
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=30, cwd=Path(__file__).resolve().parents[1])
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.splitlines()[0] == "1 True True True True"
+    with pytest.raises(ValueError, match="thread policy"):
+        pin_other_threads(None, "fifo")
 
 
 @pytest.mark.timeout(60)

@@ -267,7 +267,8 @@ def _serve(args: argparse.Namespace, host: Any, ap: Any, endpoints: Any, record:
                     record=record, tickers=tickers, late_tickers=late_tickers, awaiting=awaiting,
                     answered_first=answered_first,
                     preparers=preparers, signing=args.signing,
-                    zenoh_cpus=args.zenoh_cpus)
+                    zenoh_cpus=args.zenoh_cpus,
+                    zenoh_thread_policy=args.zenoh_thread_policy)
     try:
         server.open()
     except OSError as e:
