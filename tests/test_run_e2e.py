@@ -150,7 +150,7 @@ def test_lockstep_runs_are_the_same_to_the_last_bit(tmp_path, capsys):
     two, about one run in 7 differed (0.12665 m at the handover, 0.12594792 m at the
     takeoff, against 0.12594449 m); before the third, 2 of 3 runs with 12 such pauses
     (0.12612594 m and 0.12612574 m against 0.12612576 m: an odometry sample paired a tick
-    late, replies not waited for), and 2 of ~60 unpaused runs on a busy machine. A companion
+    late, replies not waited for), and 2 of ~160 unpaused runs on a busy machine. A companion
     up only after TAKEOFF_NOT_BEFORE_S (a cold start of the machine) takes off in the
     real-time start-up, as it must: then there is nothing to compare."""
     docs, logs = [], []
