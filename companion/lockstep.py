@@ -60,11 +60,10 @@ def pin_other_threads(cpus: Set[int] | None, policy: str | None = None) -> int:
     meanwhile, is logged and skipped: the loop runs anyway.
 
     Why (``sitl.run.ZENOH_THREADS``): in the main job each process's main thread has a CPU of
-    its own, and its Zenoh threads -- woken by every message -- then run beside it at
-    ``idle`` policy: they never preempt the main thread, which yields at once whenever it
-    waits for what they carry. ``idle`` starves them while the CPU has other work, so it is
-    for a loop that waits for a peer every tick, as a lockstep one does; the Zenoh lease
-    (800 ms) is lost if the main thread computes that long without waiting."""
+    its own, and its Zenoh threads -- woken by every message -- run beside it at ``batch``
+    policy: a wake-up does not preempt the main thread, which yields at once whenever it
+    waits for what they carry. ``idle`` never lets them preempt it, but starves them while
+    the CPU has any other work (their Zenoh lease, 800 ms, is then at risk)."""
     if policy is not None and policy not in THREAD_POLICIES:
         raise ValueError(f"thread policy must be one of {', '.join(THREAD_POLICIES)}, "
                          f"got {policy!r}")

@@ -217,8 +217,8 @@ def add_zenoh_arguments(parser: Any, *, default_listen: str, thread_cpus: bool =
     from companion.lockstep import THREAD_POLICIES
     parser.add_argument("--zenoh-thread-policy", choices=THREAD_POLICIES, default=None,
                         help="Linux scheduling policy of those threads from the loop's start "
-                        "(idle: they run only while the main thread waits -- for a loop that "
-                        "waits for a peer every tick, as in lockstep); None: as they started")
+                        "(batch: their wake-ups do not preempt the main thread; idle: they run "
+                        "only when nothing else wants the CPU); None: as they started")
 
 
 def _cpus_arg(text: str) -> frozenset[int]:

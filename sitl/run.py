@@ -89,31 +89,32 @@ which is only polling for that very message. The circle over sockets, 20 interle
 in three series (the worktree pinned with ``taskset``, then this code): paired ratio median
 1.020, mean 1.038, 14 of 20 faster (series medians 1.046, 0.999, 1.034) -- a small gain
 against this machine's noise, kept because it never costs the loop's own work anything.
-Since then the Zenoh threads run at ``idle`` policy from the loop's start
-(:data:`ZENOH_THREADS`: 1.143 more). ``--no-pin-cpus`` leaves the scheduler free (a machine
+Since then the Zenoh threads run at ``batch`` policy from the loop's start
+(:data:`ZENOH_THREADS`: 1.099 more). ``--no-pin-cpus`` leaves the scheduler free (a machine
 with other work on those CPUs), and then leaves the Zenoh threads alone too."""
 
 
-ZENOH_THREADS = "idle"
+ZENOH_THREADS = "batch"
 """With :data:`PIN_CPUS`: from its loop's start, each process's Zenoh threads -- on its own CPU,
 beside its main thread -- run at this Linux scheduling policy (``--zenoh-thread-policy``,
-:func:`companion.lockstep.pin_other_threads`; None: left as they started). At ``idle`` they
-never preempt the main thread: a message that comes while it computes is taken in when it
-next waits -- a lockstep loop waits for its peer every tick, yielding the CPU at once -- and
-it only needs a message when it waits for one. What each placement gave, the circle over
-sockets in interleaved series against the commit before (session 10, 2026-12-15):
+:func:`companion.lockstep.pin_other_threads`; None: left as they started). At ``batch`` a
+message's wake-up does not preempt the main thread, which mostly computes then and needs the
+message only when it next waits (a lockstep loop waits for its peer every tick), and the
+threads keep a fair share of the CPU. What each placement gave, the circle over sockets in
+interleaved series against the commit before (session 10, 2026-12-15):
 
-- own CPU, ``idle`` (this): paired ratio median 1.143, 8 of 10 faster, against the threads on
-  the other process's CPU (below); 29 of 41 faster over four series (medians 1.051, 1.117,
-  0.984, 1.065, 1.143) on a machine whose speed swung by a third meanwhile;
-- own CPU, ``batch`` (no wake-up preemption, a fair share): 1.099, 6 of 10;
+- own CPU, ``batch`` (this): paired ratio median 1.099, 6 of 10 faster, against the threads on
+  the other process's CPU at normal policy (below);
+- own CPU, ``idle``: 1.143, 8 of 10 (29 of 41 over four series), and 1.072 against ``batch``
+  (7 of 10) -- but the threads then run only when nothing else wants the CPU, and with one
+  more process beside the loop (``tools/bench/stall_watch.py``'s canary) 4 ticks of 20.5-23.3
+  ms in 20 runs came from the loop itself, the canary running meanwhile; ``batch``: none in
+  10 such runs (session 9's placement: none in 68);
 - the other process's CPU, at normal policy (``--zenoh-cpus``, session 9 to here: 1.050
   against the threads left beside their main thread at normal policy, 8 of 8);
 - the other process's CPU, ``idle``: 0.887, 1 of 5 faster.
 
-Each placement ran the circle to the same RMS to the last bit. ``idle`` starves the threads
-while other work has the CPU, so it is for this loop only, pinned: a real companion leaves them
-alone."""
+Each placement ran the circle to the same RMS to the last bit."""
 
 
 def pin_plan(enabled: bool = PIN_CPUS) -> tuple[int, int] | None:
