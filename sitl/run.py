@@ -108,8 +108,9 @@ interleaved series against the commit before (session 10, 2026-12-15):
 - own CPU, ``idle``: 1.143, 8 of 10 (29 of 41 over four series), and 1.072 against ``batch``
   (7 of 10) -- but the threads then run only when nothing else wants the CPU, and with one
   more process beside the loop (``tools/bench/stall_watch.py``'s canary) 4 ticks of 20.5-23.3
-  ms in 20 runs came from the loop itself, the canary running meanwhile; ``batch``: none in
-  10 such runs (session 9's placement: none in 68);
+  ms in 20 runs came from the loop itself (the canary ran throughout three of them, and for
+  11.8 of the fourth's 20.8 ms); ``batch``: none in 10 such runs (session 9's placement:
+  none in 68);
 - the other process's CPU, at normal policy (``--zenoh-cpus``, session 9 to here: 1.050
   against the threads left beside their main thread at normal policy, 8 of 8);
 - the other process's CPU, ``idle``: 0.887, 1 of 5 faster.
