@@ -197,8 +197,6 @@ def test_pin_plan_takes_the_first_two_cpus_or_none(monkeypatch):
 def test_a_pinned_child_and_the_threads_it_starts_stay_on_its_cpu(tmp_path):
     """``_process(..., cpu)``: the child's main thread is pinned at once, and a thread it
     starts afterwards (as Zenoh's are) inherits the pinning."""
-    import os
-
     from sitl import run
 
     cpu = sorted(os.sched_getaffinity(0))[-1]
@@ -249,13 +247,19 @@ def test_the_zenoh_cpus_flag_refuses_garbage_with_a_clear_error():
         q.parse_args(["--zenoh-thread-policy", "idle"])
 
 
+def _in_child(code: str) -> list[str]:
+    """The lines ``python -c code`` prints, run from the project's root (it must succeed)."""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=30, cwd=Path(__file__).resolve().parents[1])
+    assert res.returncode == 0, res.stderr
+    return res.stdout.splitlines()
+
+
 @pytest.mark.timeout(60)
 def test_pin_other_threads_moves_every_thread_but_the_callers():
     """``pin_other_threads``: the threads already running (Zenoh's, at a loop's start) go to
     the CPUs given, the calling thread keeps its own, and a thread one of the moved threads
     starts afterwards inherits theirs. In a child process: it moves every thread it finds."""
-    import os
-
     if not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2:
         pytest.skip("needs Linux and two CPUs")
     main_cpu, other = sorted(os.sched_getaffinity(0))[:2]
@@ -274,13 +278,7 @@ def test_pin_other_threads_moves_every_thread_but_the_callers():
         "go.set(); w.join()\n"
         "print(n, sorted(os.sched_getaffinity(0)), seen[0], seen[1], flush=True)\n"
         "print(pin_other_threads(None), flush=True)\n")
-    import subprocess
-    import sys
-
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=30, cwd=Path(__file__).resolve().parents[1])
-    assert res.returncode == 0, res.stderr
-    first, second = res.stdout.splitlines()[:2]
+    first, second = _in_child(code)[:2]
     assert first == f"1 [{main_cpu}] [{other}] [{other}]"
     assert second == "0"
 
@@ -291,8 +289,6 @@ def test_pin_other_threads_sets_the_policy_of_every_thread_but_the_callers():
     the threads already running get SCHED_IDLE, the calling thread keeps its policy, a thread
     one of them starts afterwards inherits it, and their CPUs stay as they were. In a child
     process; a policy that is not one of the three is refused before anything changes."""
-    import os
-
     from companion.lockstep import pin_other_threads
 
     if not hasattr(os, "sched_setscheduler"):
@@ -312,13 +308,7 @@ def test_pin_other_threads_sets_the_policy_of_every_thread_but_the_callers():
         "go.set(); w.join()\n"
         "print(n, os.sched_getscheduler(0) == os.SCHED_OTHER, seen[0] == os.SCHED_IDLE,\n"
         "      seen[1] == os.SCHED_IDLE, seen[2] == sorted(os.sched_getaffinity(0)), flush=True)\n")
-    import subprocess
-    import sys
-
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=30, cwd=Path(__file__).resolve().parents[1])
-    assert res.returncode == 0, res.stderr
-    assert res.stdout.splitlines()[0] == "1 True True True True"
+    assert _in_child(code)[0] == "1 True True True True"
     with pytest.raises(ValueError, match="thread policy"):
         pin_other_threads(None, "fifo")
 
@@ -327,9 +317,6 @@ def test_pin_other_threads_sets_the_policy_of_every_thread_but_the_callers():
 def test_pin_other_threads_to_cpus_not_ours_says_so_once_and_carries_on(caplog):
     """A CPU this process may not use (``--zenoh-cpus 4096``): one warning, nothing moved,
     no exception -- the loop runs with its threads where they were."""
-    import os
-    import threading
-
     from companion.lockstep import pin_other_threads
 
     if not hasattr(os, "sched_setaffinity"):
